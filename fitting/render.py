@@ -49,11 +49,18 @@ def _pass_spp(total: int, limit: int = 16) -> int:
     return 1
 
 
+#: Samples per render pass (pixels x spp): passes keep the memory bounded and the progress bar moving, but
+#: each costs a kernel launch, so a small image takes many samples per pass (one pixel at 32768 spp took
+#: 48 s in 2048 passes of 16, and under a second in one).
+PASS_SAMPLES = 1 << 22
+
+
 def render(scene, spp: int | None = None, seed: int = 0, progress: bool = True, desc: str = "render",
-           pass_limit: int = 16) -> np.ndarray:
+           pass_limit: int | None = None) -> np.ndarray:
     """Render ``scene`` (dict or ``mi.Scene``) to a linear float32 (H, W, C) array.
 
-    ``spp`` defaults to the sensor's sampler. A progress bar appears when the
+    ``spp`` defaults to the sensor's sampler; passes of at most ``pass_limit`` spp
+    (default: ``PASS_SAMPLES`` samples per pass, at least 16 spp). A progress bar appears when the
     render takes more than a second. Raises ``ValueError`` if the image holds
     NaN or infinite values (a bug or a broken input, never silently written).
     """
@@ -64,6 +71,9 @@ def render(scene, spp: int | None = None, seed: int = 0, progress: bool = True, 
     scene = load_scene(scene)
     sensor = scene.sensors()[0]
     total = int(spp or sensor.sampler().sample_count())
+    if pass_limit is None:
+        width, height = (int(v) for v in sensor.film().crop_size())
+        pass_limit = max(16, PASS_SAMPLES // max(1, width * height))
     per_pass = _pass_spp(total, pass_limit)
     passes = total // per_pass
     accumulated = None
