@@ -6,6 +6,7 @@ mirrors it (R = I - 2 (N.I) N).
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -21,6 +22,14 @@ _QUAD_CAMERA = dict(origin=(0, 0, 3.2), target=(0, 0, 0), fov=40.0)
 # Bump and normal maps read best at an angle, lit from the side.
 _RELIEF_CAMERA = dict(origin=(0, -1.6, 2.6), target=(0, 0, 0), fov=45.0)
 _RELIEF_LIGHT = (-1.8, 0.6, 0.9)
+# Photometric stereo in colour: three lights 120 degrees apart in azimuth, 35 degrees above the plane, red,
+# green and blue. Under one light a diffuse pixel shows n.l, one equation for a normal's two slopes (shape
+# from shading is ill-posed); three independent light directions, one per channel, fix both.
+_PHOTOMETRIC_LIGHTS = [((2.0 * math.cos(math.radians(35)) * math.cos(a), 2.0 * math.cos(math.radians(35)) * math.sin(a),
+                         2.0 * math.sin(math.radians(35))), colour)
+                       for a, colour in ((math.radians(-150), (1.0, 0.0, 0.0)), (math.radians(-30), (0.0, 1.0, 0.0)),
+                                         (math.radians(90), (0.0, 0.0, 1.0)))]
+RELIEF_LIGHTING = ("side", "photometric")
 
 
 @register("textured_quad", "TP8 level 0")
@@ -44,43 +53,53 @@ def textured_quad(texture=None, lit: bool = False, size=DEFAULT_SIZE, spp: int =
             "quad": shape, **lights}
 
 
-def _relief_scene(bsdf: dict, size, spp: int, light_position) -> dict:
+def _relief_scene(bsdf: dict, size, spp: int, light_position, lighting: str = "side") -> dict:
     shape = quad("plane", bsdf=bsdf)
-    return {"type": "scene", "integrator": integrator(max_depth=3),
-            "sensor": camera(**_RELIEF_CAMERA, size=size, spp=spp),
-            "plane": shape, "light": course_point_light(position=light_position), "ambient": ambient(0.03)}
+    scene = {"type": "scene", "integrator": integrator(max_depth=3),
+             "sensor": camera(**_RELIEF_CAMERA, size=size, spp=spp), "plane": shape, "ambient": ambient(0.03)}
+    if lighting == "side":
+        scene["light"] = course_point_light(position=light_position)
+    elif lighting == "photometric":
+        for i, (position, colour) in enumerate(_PHOTOMETRIC_LIGHTS):
+            scene[f"light_{'rgb'[i]}"] = course_point_light(position=position, color=colour)
+    else:
+        raise ValueError(f"lighting must be one of {', '.join(RELIEF_LIGHTING)}, got {lighting!r}")
+    return scene
 
 
 @register("bump", "TP8 level 1")
-def bump(height=None, texture=None, scale: float = 4.0, light_position=_RELIEF_LIGHT, size=DEFAULT_SIZE,
-         spp: int = DEFAULT_SPP) -> dict:
+def bump(height=None, texture=None, scale: float = 4.0, light_position=_RELIEF_LIGHT, lighting: str = "side",
+         size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """Bump mapping: a quad whose normal is perturbed by a height map, lit from the side.
 
     ``height``: a height-map path (linear; the course's ``bumpmap.png``) or
     array; default procedural bricks. ``texture``: the albedo (sRGB);
     default the bricks' colours. ``scale``: the bump plugin's ``scale``.
+    ``lighting``: ``side`` (the course's one light, at ``light_position``) or
+    ``photometric`` (red, green and blue lights from three sides: each channel
+    then sees the relief under its own light, which fixes both slopes).
     """
     albedo, heights = procedural.bricks(256)
     bsdf = {"type": "bump", "scale": float(scale),
             "height": texture_or_default(height, "linear", heights, channels=1),
             "bsdf": {"type": "diffuse", "reflectance": texture_or_default(texture, "srgb", albedo, channels=3)}}
-    return _relief_scene(bsdf, size, spp, light_position)
+    return _relief_scene(bsdf, size, spp, light_position, lighting)
 
 
 @register("normal_map", "TP8 level 1")
 def normal_map(normals=None, texture=None, flip_y: bool = False, light_position=_RELIEF_LIGHT,
-               size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
+               lighting: str = "side", size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """Normal mapping: a quad shaded with a tangent-space normal map, lit from the side.
 
     ``normals``: a normal-map path (linear RGB = 0.5 m + 0.5; e.g. the course's
     ``brique_norm.png``) or array; default derived from the procedural bricks.
-    ``flip_y`` for DirectX-style maps.
+    ``flip_y`` for DirectX-style maps. ``lighting``: as for ``bump``.
     """
     albedo, heights = procedural.bricks(256)
     bsdf = {"type": "normal_map", "flip_y": bool(flip_y),
             "normals": texture_or_default(normals, "linear", procedural.normals_from_height(heights, 4.0), channels=3),
             "bsdf": {"type": "diffuse", "reflectance": texture_or_default(texture, "srgb", albedo, channels=3)}}
-    return _relief_scene(bsdf, size, spp, light_position)
+    return _relief_scene(bsdf, size, spp, light_position, lighting)
 
 
 @register("skybox", "TP8 level 2")

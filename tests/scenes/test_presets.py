@@ -96,3 +96,31 @@ def test_mirror_rejects_unknown_mesh_formats(tmp_path):
     bad.write_text("solid")
     with pytest.raises(scenes.AssetError, match="unsupported mesh format '.stl'"):
         scenes.preset("mirror", mesh=str(bad))
+
+
+def _plane_centre(height, lighting, scale=4.0):
+    """The radiance at the plane's centre: the preset's camera narrowed to one pixel of half a degree."""
+    grey = np.full((2, 2, 3), 0.8, np.float32)
+    scene = scenes.preset("bump", height=np.asarray(height, np.float32), texture=grey, lighting=lighting,
+                          scale=scale)
+    # Many samples: a channel is lit only when next-event estimation picks its light (a third of them).
+    scene["sensor"] = camera(origin=(0, -1.6, 2.6), target=(0, 0, 0), fov=0.5, size=(1, 1), spp=32768)
+    return render(scene, progress=False)[0, 0]
+
+
+def test_photometric_lighting_gives_each_channel_its_own_light():
+    """Three lights at 35 degrees elevation: a flat grey plane shows 0.8 (sin 35 + ambient 0.03) in every
+    channel; a relief rising towards +x tilts its normal towards the red light (-x), away from the green."""
+    flat = _plane_centre(np.zeros((8, 8)), "photometric")
+    np.testing.assert_allclose(flat, 0.8 * (np.sin(np.radians(35)) + 0.03), rtol=0.02)
+    ramp = np.tile(np.linspace(0.0, 1.0, 64), (64, 1))  # height rising with u, i.e. towards +x
+    tilted = _plane_centre(ramp, "photometric", scale=16.0)
+    assert tilted[0] > 1.15 * flat[0] and tilted[1] < 0.85 * flat[1], (flat, tilted)
+    assert abs(tilted[2] - flat[2]) < 0.05 * flat[2], (flat, tilted)
+    side = _plane_centre(np.zeros((8, 8)), "side")
+    assert np.ptp(side) < 0.01 * side.mean(), "the course's side light is white"
+
+
+def test_unknown_relief_lighting_is_a_clear_error():
+    with pytest.raises(ValueError, match="lighting must be one of side, photometric"):
+        scenes.preset("bump", lighting="studio")
