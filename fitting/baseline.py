@@ -75,8 +75,11 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
         if now >= seconds:
             break
     maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in setup.fitted}
+    resolved = {fp.name: map_rmse(maps[fp.name], fp.truth_metric, fp.metric_coverage, fp.metric_shape,
+                                  fp.offset_invariant, mask=fp.resolved)["rmse"]
+                for fp in setup.fitted if fp.truth is not None and fp.kind == "map" and fp.resolved.any()}
     return {"history": history, "maps": maps, "steps": i, "seconds": history[-1]["t"],
-            "final": history[-1]["map_error"], "setup": setup}
+            "final": history[-1]["map_error"], "rmse_resolved": resolved, "setup": setup}
 
 
 __all__ = ["baseline_fit"]

@@ -45,7 +45,7 @@ class ConfigError(ValueError):
 
 LOSSES = ("l2", "l1", "relative", "tonemapped")
 REGULARIZERS = ("none", "tv", "smooth")
-MAPPINGS = ("sigmoid", "clamp")
+MAPPINGS = ("auto", "sigmoid", "clamp")
 SCHEDULES = ("constant", "cosine", "step")
 OPTIMIZERS = ("adam",)
 PLACEMENTS = ("sphere", "upper", "ring")
@@ -106,8 +106,15 @@ class FitSettings:
     spp: int = 8
     #: Views rendered per step (0: all the fitted views).
     views_per_step: int = 1
+    #: Render every fitted view in each step, side by side in one ``batch`` sensor (one render call), with
+    #: ``spp`` samples per pixel; ``views_per_step`` is then unused.
+    batch_views: bool = False
     loss: str = "l2"
-    mapping: str = "sigmoid"
+    #: Latent -> physical: "sigmoid", "clamp" (projected steps), or "auto": sigmoid, but clamp for a
+    #: parameter seen only up to an offset (a height: its [0, 1] range is a convention, and a sigmoid would
+    #: slow the relief's tops and bottoms by its vanishing slope; measured on bumpmap.png at 256², 60 s:
+    #: RMSE 0.069 with clamp against 0.081 with sigmoid at twice the rate).
+    mapping: str = "auto"
     #: "map" (a texture), "constant" (one value per channel), or "auto" (as the scene has it).
     representation: str = "auto"
     #: Coarse-to-fine ladder: start resolution and finest resolution ("auto": what the views can constrain).
@@ -124,6 +131,12 @@ class FitSettings:
     #: (whose data gradient is tiny), see docs/fitting.md.
     regularizer: str = "none"
     reg_weight: float = 0.002
+    #: Sobolev preconditioning of map steps (fitting/precondition.py): lambda in texels² of the current
+    #: level (0: off); the optimiser steps u with latent = (I + lambda L)^-1 u.
+    smoothing: float = 0.0
+    #: Adam's second moment per texel ("texel") or one for the whole map ("map", as Nicolet et al.'s
+    #: uniform Adam: keeps the relative sizes of a preconditioned step).
+    adam_normalise: str = "texel"
     optimizer: str = "adam"
     #: Adam's rate in latent units, for maps. Measured on the demo fit (60 s): 0.25 ends at roughness RMSE
     #: 0.11, 0.05 at 0.06: Adam normalises the gradient's size away, so where a texel's gradient is mostly
@@ -258,6 +271,7 @@ def validate(config: FitConfig, path=None) -> FitConfig:
         value = getattr(f, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"fit.{name} must be a positive integer, got {value!r}", path)
+    _check_type(f.batch_views, (bool,), "fit.batch_views", path, "true or false")
     if isinstance(f.views_per_step, bool) or not isinstance(f.views_per_step, int) or f.views_per_step < 0:
         raise ConfigError(f"fit.views_per_step must be an integer >= 0 (0: all views), got {f.views_per_step!r}",
                           path)
@@ -265,7 +279,7 @@ def validate(config: FitConfig, path=None) -> FitConfig:
         value = getattr(f, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
             raise ConfigError(f"fit.{name} must be a positive number, got {value!r}", path)
-    for name in ("reg_weight",):
+    for name in ("reg_weight", "smoothing"):
         value = getattr(f, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
             raise ConfigError(f"fit.{name} must be a number >= 0, got {value!r}", path)
@@ -279,7 +293,8 @@ def validate(config: FitConfig, path=None) -> FitConfig:
         raise ConfigError(f"fit.seconds must be a positive number of seconds, got {f.seconds!r}", path)
     for name, options in (("loss", LOSSES), ("regularizer", REGULARIZERS), ("mapping", MAPPINGS),
                           ("schedule", SCHEDULES), ("optimizer", OPTIMIZERS), ("select", ("held_out", "last")),
-                          ("representation", ("auto", "map", "constant")), ("ladder_split", ("texels", "half"))):
+                          ("representation", ("auto", "map", "constant")), ("ladder_split", ("texels", "half")),
+                          ("adam_normalise", ("texel", "map"))):
         value = getattr(f, name)
         if value not in options:
             raise ConfigError(f"fit.{name} must be one of {', '.join(options)}, got {value!r}"

@@ -14,7 +14,24 @@ def seen_mask(coverage, threshold: float = 0.0) -> np.ndarray:
     return cov > threshold
 
 
-def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bool = False) -> dict:
+def resolved_mask(coverage, min_density: float = 1.0) -> np.ndarray:
+    """Seen texels that the views also *resolve*: at least ``min_density`` pixels per texel around them.
+
+    ``coverage`` counts the pixel rays landing on each texel (at the metric resolution). A texel hit by one
+    ray is seen, but where the pixels are sparser than the texels (a sphere's poles, where a row of texels
+    shrinks to a point; a surface seen edge-on) the views constrain only an average over several texels.
+    The density is the 3 x 3 mean of the counts, so single hits between empty texels do not pass.
+    """
+    cov = np.asarray(coverage, np.float64)
+    cov = cov[..., 0] if cov.ndim == 3 else cov
+    h, w = cov.shape
+    padded = np.pad(cov, 1, mode="edge")
+    density = sum(padded[i:i + h, j:j + w] for i in range(3) for j in range(3)) / 9.0
+    return (cov > 0) & (density >= min_density)
+
+
+def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bool = False,
+             mask=None) -> dict:
     """RMSE between a fitted map and the truth over the seen texels.
 
     Both maps (and the coverage) are resampled to ``resolution`` (h, w)
@@ -23,7 +40,8 @@ def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bo
     renderer interpolates it) at 4x ``resolution``. ``offset_invariant`` removes each map's mean over the seen texels
     first (a height is seen only through its slopes) and divides by the truth's
     seen range, so 0.05 means 5 % of the relief. Constants (1-D) compare directly.
-    Returns ``{"rmse", "seen_fraction", "texels"}``.
+    ``mask`` (h, w bool at ``resolution``) replaces the seen set, e.g. ``resolved_mask(coverage)``.
+    Returns ``{"rmse", "seen_fraction", "texels"}`` (the fraction is of the mask when one is given).
     """
     fitted = np.asarray(fitted, np.float64)
     truth = np.asarray(truth, np.float64)
@@ -46,7 +64,9 @@ def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bo
         fitted = resize(fitted, fine)
     f = resize(fitted, resolution)
     t = resize(truth, resolution)
-    if coverage is None:
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+    elif coverage is None:
         mask = np.ones(resolution, bool)
     else:
         cov = np.asarray(coverage, np.float64)
@@ -78,4 +98,4 @@ def psnr(image, target, peak: float | None = None) -> float:
     return float("inf") if mse == 0 else float(10 * np.log10(peak * peak / mse))
 
 
-__all__ = ["seen_mask", "map_rmse", "psnr"]
+__all__ = ["seen_mask", "resolved_mask", "map_rmse", "psnr"]

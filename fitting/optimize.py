@@ -42,12 +42,12 @@ import numpy as np
 import mitsuba as mi
 import drjit as dr
 
-from . import losses, regularizers
+from . import losses, precondition, regularizers
 from .config import ConfigError, FitConfig, to_dict
-from .metrics import map_rmse, psnr
+from .metrics import map_rmse, psnr, resolved_mask
 from .params import (SIGNAL_WEIGHT, FittedParam, build_params, choose_finest, file_name, ladder, level_shape,
                      resize, resolve, short_name)
-from .views import (load_scene, load_targets, place_cameras, render_targets, shapes_for_key, splat_counts,
+from .views import (batch_sensor, load_scene, load_targets, place_cameras, render_targets, shapes_for_key, splat_counts,
                     uv_observations)
 
 #: Adam's denominator offset: losses are means over pixels, so per-texel gradients are tiny (1e-7 is common).
@@ -113,8 +113,8 @@ def step_views(seed: int, step: int, count: int, per_step: int) -> list[int]:
 class Adam:
     """Adam on numpy arrays; its whole state is plain arrays (checkpointed)."""
 
-    def __init__(self, beta1=0.9, beta2=0.99, eps=ADAM_EPS):
-        self.beta1, self.beta2, self.eps = beta1, beta2, eps
+    def __init__(self, beta1=0.9, beta2=0.99, eps=ADAM_EPS, uniform: bool = False):
+        self.beta1, self.beta2, self.eps, self.uniform = beta1, beta2, eps, uniform
         self.m, self.v, self.t = {}, {}, {}
 
     def resample(self, name, old_shape, new_shape):
@@ -143,6 +143,9 @@ class Adam:
         v = self.beta2 * v + (1 - self.beta2) * g * g
         mhat = m / (1 - self.beta1 ** t)
         vhat = v / (1 - self.beta2 ** t)
+        if self.uniform and vhat.size > 1:
+            # One normaliser per array (its largest texel), so that a preconditioned step keeps its shape.
+            vhat = np.full_like(vhat, vhat.max())
         return x - lr * mhat / (np.sqrt(vhat) + self.eps), m, v, t
 
 
@@ -363,6 +366,8 @@ class _Setup:
                 fp.metric_coverage = splat_counts(fp.uv, fp.metric_shape)
                 fp.truth_metric = None if fp.truth is None else resize(fp.truth, fp.metric_shape)
                 fp.seen_fraction = float(np.mean(fp.metric_coverage > 0))
+                fp.resolved = resolved_mask(fp.metric_coverage)
+                fp.resolved_fraction = float(np.mean(fp.resolved))
             else:
                 fp.metric_shape, fp.coverage, fp.metric_coverage, fp.seen_fraction = None, None, None, 1.0
 
@@ -375,6 +380,17 @@ class _Setup:
             truth = fp.truth_metric if fp.kind == "map" else fp.truth
             value = fp.answer() if which == "answer" else fp.estimate()
             r = map_rmse(value, truth, fp.metric_coverage, fp.metric_shape, fp.offset_invariant)
+            errors[fp.name] = r["rmse"]
+        return errors
+
+    def resolved_errors(self) -> dict:
+        """RMSE of each map's answer over the texels the views resolve (``metrics.resolved_mask``)."""
+        errors = {}
+        for fp in self.fitted:
+            if fp.truth is None or fp.kind != "map" or not fp.resolved.any():
+                continue
+            r = map_rmse(fp.answer(), fp.truth_metric, fp.metric_coverage, fp.metric_shape, fp.offset_invariant,
+                         mask=fp.resolved)
             errors[fp.name] = r["rmse"]
         return errors
 
@@ -438,8 +454,17 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
     fitted = setup.fitted
     loss_fn = losses.get(settings.loss)
     reg_fn = regularizers.get(settings.regularizer)
-    adam = Adam(settings.beta1, settings.beta2)
+    adam = Adam(settings.beta1, settings.beta2, uniform=settings.adam_normalise == "map")
     n_views = len(setup.sensors)
+    if settings.batch_views and n_views:
+        try:
+            step_sensors = [batch_sensor(setup.sensors)]
+        except ValueError as error:
+            raise ConfigError(f"fit.batch_views: {error}", config.source) from None
+        step_targets = [mi.TensorXf(np.ascontiguousarray(np.concatenate(
+            [np.asarray(img[..., :3], np.float32) for img in setup.targets], axis=1)))]
+    else:
+        step_sensors, step_targets = setup.sensors, setup.target_tensors
 
     state = {"step": 0, "elapsed": 0.0, "lr_scale": 1.0, "skipped": 0, "consecutive": 0, "history": [],
              "ema": None, "best_ema": None, "best_step": 0, "levels": {fp.key: 0 for fp in fitted},
@@ -506,6 +531,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
     def make_report(status, message, final):
         per = {}
         errors = setup.map_errors()
+        resolved = setup.resolved_errors()
         for fp in fitted:
             entry = {"key": fp.key, "kind": fp.kind, "range": [fp.mapping.lo, fp.mapping.hi],
                      "mapping": fp.mapping.name, "seen_fraction": fp.seen_fraction}
@@ -520,6 +546,9 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
                 entry["rmse_seen"] = errors[fp.name]
                 entry["offset_invariant"] = fp.offset_invariant
                 entry["rmse_initial"] = state["initial_error"].get(fp.name)
+            if fp.name in resolved:
+                entry["rmse_resolved"] = resolved[fp.name]
+                entry["resolved_fraction"] = fp.resolved_fraction
             per[fp.name] = entry
         return {"status": status, "message": message, "final": final,
                 "seconds": state["elapsed"], "iterations": state["step"],
@@ -534,7 +563,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
 
     # Compile the kernels before the clock starts (one throw-away forward/backward pass).
     if n_views:
-        render_loss(setup.scene, setup.params, fitted, setup.sensors, setup.target_tensors, [0], settings.spp,
+        render_loss(setup.scene, setup.params, fitted, step_sensors, step_targets, [0], settings.spp,
                     settings.seed + 999_983, 0, loss_fn)
     dr.sync_thread()
 
@@ -559,13 +588,12 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
             for fp in fitted:
                 level = level_for(p, fp.levels, settings.ladder_split) if fp.kind == "map" else 0
                 if level != fp.level:
-                    old = fp.shape
                     fp.set_level(level)
                     best_latents[fp.key] = fp.latent.copy()
                     adam.reset(fp.key)  # measured: better than carrying the moments over (Adam.resample)
             lr = settings.lr * schedule(settings.schedule, p, settings.final_lr_fraction) * state["lr_scale"]
-            views = step_views(settings.seed, step, n_views, settings.views_per_step)
-            loss, grads = render_loss(setup.scene, setup.params, fitted, setup.sensors, setup.target_tensors,
+            views = [0] if settings.batch_views else step_views(settings.seed, step, n_views, settings.views_per_step)
+            loss, grads = render_loss(setup.scene, setup.params, fitted, step_sensors, step_targets,
                                       views, settings.spp, settings.seed, step, loss_fn)
             latent_grads = {}
             reg_total = 0.0
@@ -600,7 +628,14 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
             updates = {}
             for fp in fitted:
                 rate = lr if fp.kind == "map" else lr * settings.constant_lr / settings.lr
-                x, m, v, t = adam.step(fp.key, fp.latent, latent_grads[fp.key], rate)
+                g = latent_grads[fp.key]
+                if fp.kind == "map" and settings.smoothing > 0:
+                    # Step u with latent = P u: gradient P g, step P du (fitting/precondition.py).
+                    g = precondition.smooth(g, settings.smoothing)
+                    du, m, v, t = adam.step(fp.key, np.zeros_like(g), g, rate)
+                    x = fp.latent + precondition.smooth(du, settings.smoothing)
+                else:
+                    x, m, v, t = adam.step(fp.key, fp.latent, g, rate)
                 updates[fp.key] = (fp.mapping.project(x), m, v, t)
             # Commit the step at once (a Ctrl-C lands before or after, never in between).
             for fp in fitted:

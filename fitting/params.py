@@ -380,8 +380,11 @@ def build_params(names, params, settings) -> list[FittedParam]:
                 value_type = "color" if channels == 3 else "float"
                 full_shape = (channels,)
             display = name if len(keys) == 1 else key.rsplit(".", 1)[0] if key.endswith((".data", ".value")) else key
+            mapping = settings.mapping
+            if mapping == "auto":
+                mapping = "clamp" if short in OFFSET_INVARIANT else "sigmoid"
             fp = FittedParam(name=display, key=key, kind=kind, channels=channels,
-                             mapping=make_mapping(settings.mapping, lo, hi), full_shape=full_shape,
+                             mapping=make_mapping(mapping, lo, hi), full_shape=full_shape,
                              levels=[1], truth=truth, value_type=value_type,
                              offset_invariant=short in OFFSET_INVARIANT)
             fitted.append(fp)

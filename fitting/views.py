@@ -131,9 +131,17 @@ def build_scene_dict(config) -> dict:
 
 
 def load_scene(config):
+    """The fit's scene. A plugin's ``AssetError`` (a bad texture, a missing cube face) stays one, naming its
+    file; anything else Mitsuba refuses becomes a ``ConfigError`` naming the config."""
+    from scenes.errors import AssetError
+
+    from .render import load_scene as load_scene_dict
+
     scene_dict = build_scene_dict(config)
     try:
-        return mi.load_dict(scene_dict)
+        return load_scene_dict(scene_dict)
+    except AssetError:
+        raise
     except Exception as error:  # Mitsuba's own message, one line
         first = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
         raise ConfigError(f"[scene]: Mitsuba could not load the scene: {first}", config.source) from None
@@ -210,6 +218,24 @@ def make_sensor(origin, target, up, fov, width, height, spp=1, to_world=None):
                          "film": {"type": "hdrfilm", "width": int(width), "height": int(height),
                                   "rfilter": {"type": "box"}, "pixel_format": "rgb"},
                          "sampler": {"type": "independent", "sample_count": int(spp)}})
+
+
+def batch_sensor(sensors) -> "mi.Sensor":
+    """All ``sensors`` as one Mitsuba ``batch`` sensor: their images side by side in one film, in order.
+
+    One render call then covers every view: the per-call cost of the differentiable integrator (tracing
+    its Python loop, launching its kernels: tens of ms) is paid once per step instead of once per view.
+    The views must share one resolution.
+    """
+    sizes = {tuple(int(v) for v in s.film().size()) for s in sensors}
+    if len(sizes) != 1:
+        raise ValueError(f"a batch needs views of one size, got {sorted(sizes)}")
+    (width, height), = sizes
+    children = {f"view_{i:03d}": s for i, s in enumerate(sensors)}
+    return mi.load_dict({"type": "batch", **children,
+                         "film": {"type": "hdrfilm", "width": width * len(sensors), "height": height,
+                                  "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                         "sampler": {"type": "independent", "sample_count": 1}})
 
 
 def place_cameras(scene, keys, target_config) -> tuple[list, list]:
@@ -325,6 +351,6 @@ def splat_counts(uv, shape) -> np.ndarray:
     return counts
 
 
-__all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor",
+__all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor", "batch_sensor",
            "render_targets", "load_targets", "uv_observations", "splat_counts", "shapes_for_key",
            "bounding_sphere", "view_directions"]

@@ -35,7 +35,7 @@ def test_good_config_loads_with_defaults(tmp_path):
     assert config.scene.preset == "pbr_spheres"
     assert config.target.resolution == [64, 64]
     assert config.fit.iterations == 50 and config.fit.init == {"roughness": 0.4}
-    assert config.fit.loss == "l2" and config.fit.mapping == "sigmoid"
+    assert config.fit.loss == "l2" and config.fit.mapping == "auto"
     assert config.base_dir == tmp_path.resolve()
 
 
@@ -86,3 +86,13 @@ def test_constant_rate_must_be_positive():
 
     with pytest.raises(ConfigError, match="fit.constant_lr must be a positive number, got -1"):
         config_from_dict({"scene": {"preset": "pbr_spheres"}, "fit": {"params": ["metallic"], "constant_lr": -1}})
+
+
+def test_a_broken_asset_in_the_scene_is_named_by_the_command(tmp_path, capsys):
+    """A cube-map folder without its faces: the plugin's AssetError reaches the user as one line naming it."""
+    (tmp_path / "sky_faces").mkdir()
+    config = write(tmp_path, GOOD.replace('environment = "sky"', 'environment = "sky_faces"'))
+    code = run_fit_command(config, tmp_path / "out")
+    out = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in out
+    assert out.startswith("pbrfit: error: ") and "sky_faces" in out and "Traceback" not in out

@@ -39,3 +39,18 @@ def test_psnr():
     target = np.full((4, 4, 3), 0.5)
     assert psnr(target, target) == float("inf")
     assert abs(psnr(target + 0.05, target, peak=1.0) - 26.0206) < 1e-3
+
+
+def test_resolved_texels_exclude_sparse_single_hits():
+    from fitting.metrics import resolved_mask
+
+    coverage = np.zeros((12, 12))
+    coverage[:, :6] = 4.0  # densely observed
+    coverage[::3, 7::3] = 1.0  # a ray here and there: seen, but the pixels are sparser than the texels
+    mask = resolved_mask(coverage)
+    assert mask[:, :5].all() and not mask[:, 7:].any()
+    truth = np.zeros((12, 12, 1))
+    fitted = truth.copy()
+    fitted[:, 6:] = 1.0
+    assert map_rmse(fitted, truth, coverage, mask=mask)["rmse"] < 1e-12
+    assert map_rmse(fitted, truth, coverage)["rmse"] > 0.3

@@ -168,3 +168,102 @@ def test_ladder_split_follows_texel_counts():
     assert level_for(0.3, [32]) == 0
     # "half": the finest level takes the second half; the others share the first equally.
     assert [level_for(p, levels, "half") for p in (0.0, 0.2, 0.4, 0.5, 0.9)] == [0, 1, 2, 3, 3]
+
+
+def _photographs(folder, roughness=0.3, count=5, res=20):
+    """Renders of the sphere saved as EXR files with a cameras.json, as a user's photographs would come."""
+    from fitting.views import make_sensor, procedural_environment
+    from scenes.images import write_image
+
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "prb", "max_depth": 2},
+                          "sky": {"type": "envmap", "bitmap": mi.Bitmap(procedural_environment())},
+                          **sphere_scene(roughness)})
+    folder.mkdir(parents=True, exist_ok=True)
+    views = []
+    for i in range(count):
+        angle = 2 * np.pi * i / count
+        origin = [4.0 * np.sin(angle), 1.2, 4.0 * np.cos(angle)]
+        sensor = make_sensor(origin, [0, 0, 0], [0, 1, 0], 35, res, res)
+        write_image(folder / f"v{i}.exr", np.asarray(mi.render(scene, sensor=sensor, spp=64, seed=i).numpy()))
+        if i == 0:  # one camera given as a matrix, as exported by another tool
+            m = mi.ScalarTransform4f().look_at(origin=origin, target=[0, 0, 0], up=[0, 1, 0]).matrix
+            views.append({"image": "v0.exr", "to_world": np.asarray(m).tolist()})
+        else:
+            views.append({"image": f"v{i}.exr", "origin": origin, "target": [0, 0, 0], "up": [0, 1, 0]})
+    (folder / "cameras.json").write_text(json.dumps({"fov": 35, "views": views, "held_out": ["v2.exr"]}))
+    return folder
+
+
+def images_config(folder, **fit_options):
+    fit_table = {"params": ["roughness"], "iterations": 40, "spp": 8, "views_per_step": 4, "progress": False,
+                 "seed": 1, "init": {"roughness": 0.6}}
+    fit_table.update(fit_options)
+    return config_from_dict({"scene": {"scene_dict": sphere_scene(0.6), "environment": "sky", "max_depth": 2},
+                             "target": {"synthetic": False, "images": str(folder)}, "fit": fit_table})
+
+
+def test_fit_from_images_on_disk_with_their_cameras(tmp_path):
+    """The real-photograph path: EXR targets and cameras.json (matrix and look-at views, one held out)."""
+    folder = _photographs(tmp_path / "photos")
+    result = fit(images_config(folder), tmp_path / "out")
+    value = float(result.maps["roughness"].ravel()[0])
+    assert result.status == "completed"
+    assert abs(value - 0.3) < 0.03, f"fitted roughness {value:.3f} from the images, truth 0.3"
+    report = result.report
+    assert report["views"] == 4 and report["held_out_views"] == 1
+    assert report["held_out_psnr"]["held_000"] > 30
+    assert "rmse_seen" not in report["params"]["roughness"], "no truth is known for photographs"
+
+
+def test_images_path_errors_name_the_file(tmp_path):
+    from scenes import AssetError
+
+    folder = _photographs(tmp_path / "photos", count=3, res=8)
+    (folder / "v1.exr").unlink()
+    with pytest.raises(AssetError, match="v1.exr"):
+        fit(images_config(folder))
+    (folder / "cameras.json").write_text("{\"views\": [")
+    with pytest.raises(AssetError, match=r"cameras.json.*invalid JSON"):
+        fit(images_config(folder))
+    (folder / "cameras.json").write_text(json.dumps({"views": [{"image": "v0.exr"}]}))
+    with pytest.raises(AssetError, match=r"views\[0\] needs"):
+        fit(images_config(folder))
+
+
+def test_height_maps_step_linearly_and_other_maps_through_a_sigmoid():
+    scene = sphere_scene(stripes())
+    scene["ball"]["bsdf"] = {"type": "bump", "height": bitmap_texture(stripes()[..., None], "linear", 1),
+                             "bsdf": scene["ball"]["bsdf"]}
+    config = make_config(scene, ["height", "roughness"], iterations=1)
+    setup = optimize._Setup(config, None, reuse_targets=False)
+    mappings = {fp.name: fp.mapping.name for fp in setup.fitted}
+    assert mappings == {"height": "clamp", "roughness": "sigmoid"}
+
+
+def test_uniform_adam_keeps_the_shape_of_a_step():
+    adam = optimize.Adam(0.8, 0.99, uniform=True)
+    g = np.array([[1.0, 0.5], [0.25, -1.0]])
+    x, *_ = adam.step("k", np.zeros_like(g), g, 0.1)
+    np.testing.assert_allclose(x, -0.1 * g, rtol=1e-6)  # first step: m/sqrt(v) with one v for the array
+    x, *_ = optimize.Adam(0.8, 0.99).step("k", np.zeros_like(g), g, 0.1)
+    np.testing.assert_allclose(np.abs(x), 0.1, rtol=1e-6)  # per-texel Adam: a sign step
+
+
+def test_batched_views_recover_a_constant_roughness():
+    """All views in one `batch` render per step: the same recovery as view by view."""
+    config = make_config(sphere_scene(0.3), ["roughness"], res=20, views=4, iterations=40, spp=8,
+                         batch_views=True, init={"roughness": 0.6})
+    result = fit(config)
+    value = float(result.maps["roughness"].ravel()[0])
+    assert result.status == "completed" and abs(value - 0.3) < 0.02, f"fitted roughness {value:.3f}, truth 0.3"
+
+
+def test_batched_views_need_one_image_size(tmp_path):
+    from fitting import ConfigError
+
+    folder = _photographs(tmp_path / "photos", count=3, res=8)
+    from scenes.images import read_image, write_image
+
+    write_image(folder / "v1.exr", np.repeat(read_image(folder / "v1.exr"), 2, axis=1))  # 16 x 8
+    with pytest.raises(ConfigError, match="batch_views: a batch needs views of one size"):
+        fit(images_config(folder, batch_views=True))

@@ -121,3 +121,17 @@ def test_short_name():
     assert short_name("obj.bsdf.roughness.data") == "roughness"
     assert short_name("sphere.bsdf.metallic.value") == "metallic"
     assert short_name("plane.bsdf.scale") == "scale"
+
+
+def test_sobolev_smoothing_inverts_i_plus_lambda_laplacian(rng):
+    from fitting.precondition import laplacian, smooth
+
+    a = rng.normal(size=(13, 21, 2))
+    b = rng.normal(size=(13, 21, 2))
+    for lam in (0.5, 7.0):
+        x = smooth(a, lam)
+        np.testing.assert_allclose(x + lam * laplacian(x), a, atol=1e-10)
+        assert abs(x.mean() - a.mean()) < 1e-12, "the mean (the constant mode) is kept"
+        assert np.std(np.diff(x, axis=1)) < np.std(np.diff(a, axis=1)), "high frequencies are damped"
+    assert abs(np.sum(smooth(a, 3.0) * b) - np.sum(a * smooth(b, 3.0))) < 1e-9, "self-adjoint"
+    np.testing.assert_array_equal(smooth(a, 0.0), a)
