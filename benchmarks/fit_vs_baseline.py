@@ -4,8 +4,10 @@ Cases (the course's and Khronos' real assets; skipped with a note where absent):
 
 (a) ``waterbottle``: WaterBottle's own roughness and metallic maps as truth, 8 views at 128², 120 s.
 (b) ``metalness``: the course's ``metalnessmap.png`` as ``metalness`` on a ``phong`` sphere, 60 s.
-(c) ``height``: the course's ``bumpmap.png`` as ``height`` under ``bump`` on a plane, 60 s
-    (the height is seen only through its slopes: compared after removing the mean, divided by its range).
+(c) ``height``: the course's ``bumpmap.png`` as ``height`` under ``bump`` on a plane, 60 s, made observable
+    (its 256-wide mip level under three coloured lights); ``height_course``: the full map under the course's
+    one side light, where both methods stall (the height is seen only through its slopes: compared after
+    removing the mean, divided by its range).
 
 Both methods see the same scene, cameras, targets and metric (map RMSE over the texels the fitted views
 see, at a common metric resolution); compilation is excluded from both clocks. Prints the figures and
@@ -29,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 import mitsuba as mi  # noqa: E402
+import numpy as np  # noqa: E402
 
 import scenes  # noqa: E402
 from fitting import config_from_dict, fit  # noqa: E402
@@ -64,28 +67,65 @@ def case_metalness():
         "config": {
             "scene": {"scene_dict": lambda: scenes.preset("phong_metalness", metalness=str(path)), "max_depth": 2},
             "target": {"views": 8, "resolution": 96, "spp": 64, "held_out": 2, "elevation": [-30, 50]},
-            "fit": {"params": ["metalness"], "metric_resolution": 64}},
+            # The maze has no content below 32² (measured: levels 8-16 learn nothing) and its edges need 128²:
+            # under this metric a perfect 64² map scores 0.10, a 128² one 0.04. Measured in 60 s: 0.095 with
+            # 32-64-128 against 0.111 with the automatic 8-16-32-64 (6 pixels per texel allows 64²).
+            "fit": {"params": ["metalness"], "metric_resolution": 64, "start_resolution": 32,
+                    "max_resolution": 128}},
     }
 
 
+def _mip_level(path, width):
+    """A height map box-filtered to ``width`` texels across: the mip level a rasteriser samples at that size."""
+    from fitting.params import resize
+    from scenes.images import read_image
+
+    image = read_image(path)[..., 0]
+    return resize(image, (max(2, round(width * image.shape[0] / image.shape[1])), width)).astype("float32")
+
+
 def case_height():
+    """The relief made observable: the 256-wide mip level (no sub-pixel grooves; at the preset's scale of 4
+    per texel its slopes are 7x the full file's), under three coloured lights (shape from shading under one
+    light is ill-posed). docs/fitting.md separates the three effects."""
+    path = asset("tp", "bumpmap.png")
+    if path is None:
+        return None
+    grey = np.full((2, 2, 3), 0.8, np.float32)
+    return {
+        "title": "bumpmap.png (256-wide mip) as height, photometric lights", "seconds": 60.0,
+        "config": {
+            "scene": {"scene_dict": lambda: scenes.preset("bump", height=_mip_level(path, 256), lighting="photometric",
+                                                          texture=grey),
+                      "max_depth": 2},
+            "target": {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placement": "upper",
+                       "up": [0, 0, 1], "elevation": [55, 85], "distance": 1.6},
+            # Shading constrains slopes, not heights: a coarse level invents low-frequency relief (measured:
+            # error 0.2 -> 0.5 at 8-64² on the full map). Measured in 60 s (heights through a sigmoid then):
+            # 256² alone 0.081, 128-256 0.090.
+            "fit": {"params": ["height"], "metric_resolution": 64, "start_resolution": 256,
+                    "max_resolution": 256}},
+    }
+
+
+def case_height_course():
+    """Where it fails: the full 1839-wide map, the course's one side light, the bricks' albedo."""
     path = asset("tp", "bumpmap.png")
     if path is None:
         return None
     return {
-        "title": "bumpmap.png as height under bump on a plane", "seconds": 60.0,
+        "title": "bumpmap.png (full, 1839 wide) as height, one side light", "seconds": 60.0,
         "config": {
             "scene": {"scene_dict": lambda: scenes.preset("bump", height=str(path)), "max_depth": 2},
             "target": {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placement": "upper",
                        "up": [0, 0, 1], "elevation": [55, 85], "distance": 1.6},
-            # Shading constrains slopes, not heights: a coarse level invents low-frequency relief to mimic
-            # sub-pixel shading (measured: error 0.2 -> 0.5 at 8-64²), so the ladder starts at 128².
             "fit": {"params": ["height"], "metric_resolution": 64, "start_resolution": 128,
                     "max_resolution": 256}},
     }
 
 
-CASES = {"waterbottle": case_waterbottle, "metalness": case_metalness, "height": case_height}
+CASES = {"waterbottle": case_waterbottle, "metalness": case_metalness, "height": case_height,
+         "height_course": case_height_course}
 
 
 def _at(history, name, t):
@@ -122,11 +162,16 @@ def run_case(name, case, quick: bool):
             "rmse_initial": p.get("rmse_initial"), "pbrfit_rmse": e_ours, "baseline_rmse": e_base,
             "ratio": (e_base / e_ours) if e_ours else None, "at_seconds": t_end,
             "seen_fraction": p["seen_fraction"], "metric_resolution": p.get("metric_resolution"),
+            "pbrfit_rmse_resolved": p.get("rmse_resolved"), "resolved_fraction": p.get("resolved_fraction"),
+            "baseline_rmse_resolved": base.get("rmse_resolved", {}).get(pname),
             "pbrfit_ladder": p.get("ladder"), "offset_invariant": p.get("offset_invariant"),
             "target_rmse_met": e_ours is not None and e_ours <= TARGET_RMSE,
             "target_ratio_met": bool(e_ours and e_base / e_ours >= TARGET_RATIO)}
         print(f"  {pname}: start {p.get('rmse_initial'):.3f}; at {t_end:.0f} s pbrfit {e_ours:.3f}, "
               f"baseline {e_base:.3f} ({e_base / e_ours:.1f}x); seen {100 * p['seen_fraction']:.0f}% of texels")
+        if p.get("rmse_resolved") is not None:
+            print(f"    over the {100 * p['resolved_fraction']:.0f}% resolved (>= 1 pixel per texel): pbrfit "
+                  f"{p['rmse_resolved']:.3f}, baseline {base['rmse_resolved'].get(pname, float('nan')):.3f} (final)")
     record["pbrfit"] = {"steps": ours.report["iterations"], "seconds": ours.report["seconds"],
                         "held_out_psnr": ours.report["held_out_psnr"],
                         "history": [(h["t"], h["map_error"]) for h in ours_hist]}
