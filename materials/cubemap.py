@@ -253,9 +253,9 @@ def load_faces(props_get, has):
                           f"{'/'.join(IMAGE_SUFFIXES)})" if folder is not None else "") for k in missing)
         hint = "" if folder is not None else " (give px, nx, py, ny, pz, nz, or folder, or sides for the lateral faces)"
         raise AssetError(where, f"cube map is missing {names}{hint}")
-    faces, first = {}, None
+    stack, first = None, None
     cache = {}
-    for key in FACES:
+    for index, key in enumerate(FACES):
         value = sources[key]
         ident = id(value) if not isinstance(value, (str, Path)) else str(value)
         if ident not in cache:
@@ -269,8 +269,14 @@ def load_faces(props_get, has):
         elif w != first[1]:
             raise AssetError(label, f"cube-map {_face_label(key)} is {w}x{w} pixels but {first[0]} "
                                     f"({first[2]}) is {first[1]}x{first[1]}; all six faces must have one size")
-        faces[key], labels[key] = array, label
-    return np.stack([faces[k] for k in FACES]), labels
+        if stack is None:  # filled face by face: never the six faces twice in memory
+            stack = np.empty((len(FACES), w, w, 3), np.float32)
+        stack[index] = array
+        labels[key] = label
+        if not any(sources[k] is value or (isinstance(value, (str, Path)) and str(sources[k]) == str(value))
+                   for k in FACES[index + 1:]):
+            cache.pop(ident, None)  # no later face reuses it
+    return stack, labels
 
 
 def cubemap_dict(scale=1.0, bsphere_radius=None, **faces):
@@ -347,6 +353,7 @@ class CubeMapEmitter(mi.Emitter):
         self.m_scale = mi.Float(scale)
         self.m_radius = radius
         self.m_data = mi.TensorXf(data)
+        del data  # the faces live on in m_data; the numpy copy would double the peak memory
         # An environment: infinite (no position) and varying with direction.
         self.m_flags = mi.EmitterFlags.Infinite | mi.EmitterFlags.SpatiallyVarying
         self.m_res = -1
@@ -389,8 +396,11 @@ class CubeMapEmitter(mi.Emitter):
         radiance's luminance up to the slow variation of the Jacobian inside a cell.
         """
         n = self.m_res
-        rgb = np.stack([np.array(dr.detach(c)) for c in self.m_padded], axis=-1).reshape(6, n + 2, n + 2, 3)
-        lum = np.maximum(rgb @ LUMINANCE.astype(np.float32), 0.0)
+        # Luminance in Dr.Jit, one array to numpy (not the three channels: six 2048² faces are 300 MB each way).
+        r, g, b = (dr.detach(c) for c in self.m_padded)
+        lum = dr.maximum(float(LUMINANCE[0]) * r + float(LUMINANCE[1]) * g + float(LUMINANCE[2]) * b, 0.0)
+        lum = np.array(lum, dtype=np.float32).reshape(6, n + 2, n + 2)
+        del r, g, b
         # Corner values: texel centres 1..n, and the face edges (padded 0.5 and n + 0.5, half way to the halo).
         lum = np.concatenate([0.5 * (lum[:, :1] + lum[:, 1:2]), lum[:, 1:-1], 0.5 * (lum[:, -2:-1] + lum[:, -1:])], 1)
         lum = np.concatenate([0.5 * (lum[:, :, :1] + lum[:, :, 1:2]), lum[:, :, 1:-1],
@@ -398,7 +408,7 @@ class CubeMapEmitter(mi.Emitter):
         edges = np.concatenate([[-1.0], (np.arange(1, n + 1) - 0.5) * 2.0 / n - 1.0, [1.0]])  # vertex a (or b)
         width, centre = np.diff(edges), 0.5 * (edges[1:] + edges[:-1])
         r2 = 1.0 + centre[None, :] ** 2 + centre[:, None] ** 2
-        solid_angle = width[None, :] * width[:, None] / (r2 * np.sqrt(r2))  # rows b, columns a
+        solid_angle = (width[None, :] * width[:, None] / (r2 * np.sqrt(r2))).astype(np.float32)  # rows b, columns a
         mean = 0.25 * (lum[:, :-1, :-1] + lum[:, :-1, 1:] + lum[:, 1:, :-1] + lum[:, 1:, 1:])
         weight = mean * solid_angle[None]
         total = weight.sum()

@@ -63,12 +63,11 @@ def read_image(path, colorspace: str = "srgb") -> np.ndarray:
 
         with Image.open(path) as im:
             im.load()
-            array = _pil_to_float(im)
+            return _pil_to_linear(im, colorspace)
     except AssetError:
         raise
     except Exception as exc:  # PIL raises many types for truncated or foreign files
         raise AssetError(path, f"cannot read image ({exc.__class__.__name__}: {exc})") from None
-    return _decode_colour(array, colorspace)
 
 
 def image_from_bytes(data: bytes, name: str, colorspace: str = "srgb") -> np.ndarray:
@@ -80,10 +79,30 @@ def image_from_bytes(data: bytes, name: str, colorspace: str = "srgb") -> np.nda
     try:
         with Image.open(io.BytesIO(data)) as im:
             im.load()
-            array = _pil_to_float(im)
+            return _pil_to_linear(im, colorspace)
     except Exception as exc:
         raise AssetError(name, f"cannot decode image ({exc.__class__.__name__}: {exc})") from None
-    return _decode_colour(array, colorspace)
+
+
+#: sRGB decoding of the 256 8-bit codes: a table lookup is exact, and decodes a 2048² face without the
+#: float intermediates of the formula (they tripled a face's memory while it was read).
+_SRGB_TABLE = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
+
+
+def _pil_to_linear(im, colorspace: str) -> np.ndarray:
+    """A PIL image -> linear float32 (H, W, C); 8-bit colour channels through ``_SRGB_TABLE``."""
+    mode = im.mode
+    if mode not in ("I;16", "I;16B", "I;16L", "I", "F") and colorspace == "srgb":
+        if mode not in ("L", "LA", "RGB", "RGBA"):
+            im = im.convert("RGBA" if "A" in mode or "transparency" in im.info else "RGB")
+        codes = np.asarray(im)
+        if codes.ndim == 2:
+            codes = codes[..., None]
+        out = _SRGB_TABLE[codes]
+        if codes.shape[2] in (2, 4):  # alpha stays linear, as glTF and PNG define it
+            out[..., -1] = codes[..., -1] / np.float32(255.0)
+        return np.ascontiguousarray(out, dtype=np.float32)
+    return _decode_colour(_pil_to_float(im), colorspace)
 
 
 def _pil_to_float(im) -> np.ndarray:

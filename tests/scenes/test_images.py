@@ -73,3 +73,19 @@ def test_bitmap_texture_is_float_differentiable_and_reusable(shared_asset):
     assert type(data).__name__ == "TensorXf" and data.shape[2] == 1
     expected = read_image(shared_asset("tp", "metalnessmap.png"), "linear")[..., 0]
     np.testing.assert_allclose(np.array(mi.traverse(first)["data"])[..., 0], expected, atol=1e-6)
+
+
+def test_8bit_srgb_decoding_by_table_equals_the_formula(tmp_path):
+    from PIL import Image
+
+    from scenes.images import read_image, srgb_to_linear
+
+    codes = np.arange(256, dtype=np.uint8)
+    rgba = np.stack([codes, codes[::-1], codes, codes[::-1]], axis=-1).reshape(16, 16, 4)
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "ramp.png")
+    image = read_image(tmp_path / "ramp.png", "srgb")
+    assert image.dtype == np.float32 and image.shape == (16, 16, 4)
+    np.testing.assert_array_equal(image[..., :3], srgb_to_linear(rgba[..., :3] / np.float32(255.0)))
+    np.testing.assert_allclose(image[..., 3], rgba[..., 3] / 255.0, rtol=1e-6)  # alpha stays linear
+    np.testing.assert_allclose(read_image(tmp_path / "ramp.png", "linear")[..., :3], rgba[..., :3] / 255.0,
+                               rtol=1e-6)
