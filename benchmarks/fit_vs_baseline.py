@@ -11,8 +11,9 @@ Cases (the course's and Khronos' real assets; skipped with a note where absent):
 
 Both methods see the same scene, cameras, targets and metric (map RMSE over the texels the fitted views
 see, at a common metric resolution); compilation is excluded from both clocks. Prints the figures and
-writes ``docs/results/fit_vs_baseline.json`` and ``docs/results/fit_vs_baseline.png`` (map error
-against seconds, both methods, each case).
+writes ``docs/results/fit_vs_baseline.json``, ``docs/results/fit_vs_baseline.png`` (map error
+against seconds, both methods, each case) and ``docs/results/fit_vs_baseline_maps.png`` (which texels:
+truth, both answers, pbrfit's error and the coverage of each map, at the metric resolution).
 
     python benchmarks/fit_vs_baseline.py [--quick] [--cases waterbottle,metalness,height]
 """
@@ -137,6 +138,14 @@ def _at(history, name, t):
     return best
 
 
+def _thin(history, points: int = 300):
+    """At most ``points`` records, evenly spread, first and last kept: the chart needs no more, the JSON stays small."""
+    if len(history) <= points:
+        return history
+    keep = np.unique(np.linspace(0, len(history) - 1, points).round().astype(int))
+    return [history[i] for i in keep]
+
+
 def run_case(name, case, quick: bool):
     seconds = case["seconds"] * (0.25 if quick else 1.0)
     table = {k: dict(v) for k, v in case["config"].items()}
@@ -174,10 +183,79 @@ def run_case(name, case, quick: bool):
                   f"{p['rmse_resolved']:.3f}, baseline {base['rmse_resolved'].get(pname, float('nan')):.3f} (final)")
     record["pbrfit"] = {"steps": ours.report["iterations"], "seconds": ours.report["seconds"],
                         "held_out_psnr": ours.report["held_out_psnr"],
-                        "history": [(h["t"], h["map_error"]) for h in ours_hist]}
+                        "history": [(h["t"], h["map_error"]) for h in _thin(ours_hist)]}
+    record["_panels"] = map_panels(ours, base)
     record["baseline"] = {"steps": base["steps"], "seconds": base["seconds"],
-                          "history": [(h["t"], h["map_error"]) for h in base["history"]]}
+                          "history": [(h["t"], h["map_error"]) for h in _thin(base["history"])]}
     return record
+
+
+def _as_metric(value, fp):
+    """A map as the metric sees it: bilinear up to 4x the metric resolution, box-averaged down to it."""
+    from fitting.params import resize
+
+    value = np.asarray(value, np.float64)
+    value = value[..., None] if value.ndim == 2 else value
+    h, w = fp.metric_shape
+    if value.shape[0] < 4 * h:
+        value = resize(value, (4 * h, 4 * w))
+    return resize(value, (h, w))[..., 0]
+
+
+def map_panels(ours, base) -> list:
+    """Per fitted map with a known truth: truth, pbrfit, baseline, |pbrfit error| and coverage, at the metric."""
+    panels = []
+    for fp in ours.params:
+        if fp.kind != "map" or fp.truth is None:
+            continue
+        truth = np.asarray(fp.truth_metric, np.float64)[..., 0]
+        fitted = _as_metric(ours.maps[fp.name], fp)
+        baseline = _as_metric(base["maps"][fp.name], fp)
+        seen = fp.metric_coverage > 0
+        if fp.offset_invariant:  # heights: mean removed over the seen texels, divided by the truth's range
+            span = float(np.ptp(truth[seen])) or 1.0
+            truth, fitted, baseline = ((m - m[seen].mean()) / span + 0.5 for m in (truth, fitted, baseline))
+        panels.append({"name": fp.name, "truth": truth, "pbrfit": fitted, "baseline": baseline, "seen": seen,
+                       "resolved": fp.resolved, "coverage": fp.metric_coverage})
+    return panels
+
+
+def map_figure(records, path):
+    """Which texels: truth | pbrfit | baseline | pbrfit's error | coverage, one row per fitted map (blue:
+    texels no fitted view sees)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(name, panel) for name, rec in records.items() for panel in rec.get("_panels", [])]
+    if not rows:
+        return
+    grey, hot = plt.get_cmap("gray").copy(), plt.get_cmap("magma").copy()
+    for cmap in (grey, hot):
+        cmap.set_bad("#5b7db1")  # texels no view sees
+    fig, axes = plt.subplots(len(rows), 5, figsize=(12, 2.6 * len(rows)), squeeze=False)
+    for (title, panel), ax_row in zip(rows, axes):
+        unseen = ~panel["seen"]
+        for ax, key in zip(ax_row[:3], ("truth", "pbrfit", "baseline")):
+            shown = np.ma.masked_array(panel[key], unseen)
+            ax.imshow(shown, cmap=grey, vmin=0, vmax=1, interpolation="nearest")
+            ax.set_title(f"{panel['name']}: {key}", fontsize=8)
+        ax_row[0].set_ylabel(title, fontsize=9)
+        error = np.ma.masked_array(np.abs(panel["pbrfit"] - panel["truth"]), unseen)
+        im = ax_row[3].imshow(error, cmap=hot, vmin=0, vmax=0.5, interpolation="nearest")
+        ax_row[3].contour(panel["resolved"] | unseen, levels=[0.5], colors="cyan", linewidths=0.5)
+        ax_row[3].set_title("|pbrfit - truth|; cyan: resolved edge", fontsize=8)
+        fig.colorbar(im, ax=ax_row[3], fraction=0.046)
+        ax_row[4].imshow(np.log1p(panel["coverage"]), cmap="viridis", interpolation="nearest")
+        ax_row[4].set_title("pixel hits per texel (log)", fontsize=8)
+        for ax in ax_row:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def chart(records, path):
@@ -227,10 +305,14 @@ def main(argv=None):
             "mitsuba": mi.__version__, "targets": {"rmse": TARGET_RMSE, "ratio": TARGET_RATIO},
             "skipped": skipped, "cases": records}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "fit_vs_baseline.json").write_text(json.dumps(data, indent=1, default=float))
     if records:
         chart(records, out / "fit_vs_baseline.png")
-    print(f"\nmachine: {machine}; wrote {out / 'fit_vs_baseline.json'} and fit_vs_baseline.png")
+        map_figure(records, out / "fit_vs_baseline_maps.png")
+    for rec in records.values():
+        rec.pop("_panels", None)
+    (out / "fit_vs_baseline.json").write_text(json.dumps(data, indent=1, default=float))
+    print(f"\nmachine: {machine}; wrote {out / 'fit_vs_baseline.json'}, fit_vs_baseline.png and "
+          "fit_vs_baseline_maps.png")
     return 0
 
 
