@@ -76,6 +76,11 @@ def case_metalness():
     }
 
 
+#: The bump cases' views: six from above the plane (and one held out), close enough to see the relief.
+PLANE_VIEWS = {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placement": "upper", "up": [0, 0, 1],
+               "elevation": [55, 85], "distance": 1.6}
+
+
 def _mip_level(path, width):
     """A height map box-filtered to ``width`` texels across: the mip level a rasteriser samples at that size."""
     from fitting.params import resize
@@ -99,8 +104,7 @@ def case_height():
             "scene": {"scene_dict": lambda: scenes.preset("bump", height=_mip_level(path, 256), lighting="photometric",
                                                           texture=grey),
                       "max_depth": 2},
-            "target": {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placement": "upper",
-                       "up": [0, 0, 1], "elevation": [55, 85], "distance": 1.6},
+            "target": dict(PLANE_VIEWS),
             # Shading constrains slopes, not heights: a coarse level invents low-frequency relief (measured:
             # error 0.2 -> 0.5 at 8-64² on the full map). Measured in 60 s (heights through a sigmoid then):
             # 256² alone 0.081, 128-256 0.090.
@@ -118,8 +122,7 @@ def case_height_course():
         "title": "bumpmap.png (full, 1839 wide) as height, one side light", "seconds": 60.0,
         "config": {
             "scene": {"scene_dict": lambda: scenes.preset("bump", height=str(path)), "max_depth": 2},
-            "target": {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placement": "upper",
-                       "up": [0, 0, 1], "elevation": [55, 85], "distance": 1.6},
+            "target": dict(PLANE_VIEWS),
             "fit": {"params": ["height"], "metric_resolution": 64, "start_resolution": 128,
                     "max_resolution": 256}},
     }

@@ -46,6 +46,17 @@ from mitsuba.chi2 import ChiSquareTest, SphericalDomain
 
 # ----------------------------------------------------------------------------- helpers
 
+def with_changes(d: dict, change: dict) -> dict:
+    """``d`` with the entries of ``change`` set, and those whose value is None removed (bad-input tests)."""
+    d = dict(d)
+    for key, value in change.items():
+        if value is None:
+            d.pop(key, None)
+        else:
+            d[key] = value
+    return d
+
+
 def as_bsdf(bsdf) -> mi.BSDF:
     """A loaded BSDF: dicts go through ``mi.load_dict``, BSDF objects pass as they are."""
     return mi.load_dict(bsdf) if isinstance(bsdf, dict) else bsdf

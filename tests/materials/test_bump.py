@@ -13,7 +13,7 @@ import materials  # noqa: F401  (first: libLLVM, variant, plugins)
 import mitsuba as mi
 
 from bsdf_checks import (chi2_check, direction, eval_pdf_consistency, finite_difference_check, furnace,
-                         hemisphere_directions, make_si, _vec3, _np, looking_down_sensor)
+                         hemisphere_directions, make_si, _vec3, _np, looking_down_sensor, with_changes)
 from scenes.images import bitmap_texture, write_image
 from scenes.procedural import smooth_field
 
@@ -306,11 +306,5 @@ def test_bump_and_normal_map_from_the_same_height_agree():
     ({"hieght": 1.0}, "unknown parameter"),
 ])
 def test_bad_input_fails_at_load_time(change, message):
-    d = bump_dict()
-    for key, value in change.items():
-        if value is None:
-            d.pop(key)
-        else:
-            d[key] = value
     with pytest.raises(Exception, match=message):
-        mi.load_dict(d)
+        mi.load_dict(with_changes(bump_dict(), change))

@@ -11,7 +11,7 @@ import mitsuba as mi
 import drjit as dr
 
 from bsdf_checks import (chi2_check, direction, eval_pdf_consistency, finite_difference_check, furnace,
-                         hemisphere_directions, make_si, _vec3, _np, looking_down_sensor)
+                         hemisphere_directions, make_si, _vec3, _np, looking_down_sensor, with_changes)
 from scenes.images import bitmap_texture, write_image
 from scenes.procedural import smooth_field
 
@@ -284,11 +284,5 @@ def test_agrees_with_mitsuba_normalmap_with_green_inverted():
     ({"normal": 1.0}, "unknown parameter"),
 ])
 def test_bad_input_fails_at_load_time(change, message):
-    d = nmap_dict(constant_map(tilted(10)))
-    for key, value in change.items():
-        if value is None:
-            d.pop(key)
-        else:
-            d[key] = value
     with pytest.raises(Exception, match=message):
-        mi.load_dict(d)
+        mi.load_dict(with_changes(nmap_dict(constant_map(tilted(10))), change))
