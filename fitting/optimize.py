@@ -47,8 +47,8 @@ from .config import ConfigError, FitConfig, to_dict
 from .metrics import map_rmse, psnr, resolved_mask
 from .params import (SIGNAL_WEIGHT, FittedParam, build_params, choose_finest, file_name, ladder, level_shape,
                      resize, resolve, short_name)
-from .views import (batch_sensor, load_scene, load_targets, place_cameras, render_targets, shapes_for_key, splat_counts,
-                    uv_observations)
+from .views import (batch_sensor, load_scene, load_targets, place_cameras, render_targets, shapes_for_key,
+                    splat_counts, uv_observations)
 
 #: Adam's denominator offset: losses are means over pixels, so per-texel gradients are tiny (1e-7 is common).
 ADAM_EPS = 1e-12
@@ -371,26 +371,17 @@ class _Setup:
             else:
                 fp.metric_shape, fp.coverage, fp.metric_coverage, fp.seen_fraction = None, None, None, 1.0
 
-    def map_errors(self, which: str = "answer") -> dict:
-        """RMSE over seen texels of each parameter's answer (or current ``"estimate"``) against the truth."""
+    def map_errors(self, which: str = "answer", resolved: bool = False) -> dict:
+        """RMSE over seen texels of each parameter's answer (or current ``"estimate"``) against the truth;
+        ``resolved``: over the texels the views resolve (``metrics.resolved_mask``), maps only."""
         errors = {}
         for fp in self.fitted:
-            if fp.truth is None:
+            if fp.truth is None or (resolved and (fp.kind != "map" or not fp.resolved.any())):
                 continue
             truth = fp.truth_metric if fp.kind == "map" else fp.truth
             value = fp.answer() if which == "answer" else fp.estimate()
-            r = map_rmse(value, truth, fp.metric_coverage, fp.metric_shape, fp.offset_invariant)
-            errors[fp.name] = r["rmse"]
-        return errors
-
-    def resolved_errors(self) -> dict:
-        """RMSE of each map's answer over the texels the views resolve (``metrics.resolved_mask``)."""
-        errors = {}
-        for fp in self.fitted:
-            if fp.truth is None or fp.kind != "map" or not fp.resolved.any():
-                continue
-            r = map_rmse(fp.answer(), fp.truth_metric, fp.metric_coverage, fp.metric_shape, fp.offset_invariant,
-                         mask=fp.resolved)
+            r = map_rmse(value, truth, fp.metric_coverage, fp.metric_shape, fp.offset_invariant,
+                         mask=fp.resolved if resolved else None)
             errors[fp.name] = r["rmse"]
         return errors
 
@@ -531,7 +522,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
     def make_report(status, message, final):
         per = {}
         errors = setup.map_errors()
-        resolved = setup.resolved_errors()
+        resolved = setup.map_errors(resolved=True)
         for fp in fitted:
             entry = {"key": fp.key, "kind": fp.kind, "range": [fp.mapping.lo, fp.mapping.hi],
                      "mapping": fp.mapping.name, "seen_fraction": fp.seen_fraction}
@@ -592,7 +583,8 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, grad_hook=None
                     best_latents[fp.key] = fp.latent.copy()
                     adam.reset(fp.key)  # measured: better than carrying the moments over (Adam.resample)
             lr = settings.lr * schedule(settings.schedule, p, settings.final_lr_fraction) * state["lr_scale"]
-            views = [0] if settings.batch_views else step_views(settings.seed, step, n_views, settings.views_per_step)
+            views = [0] if settings.batch_views else step_views(settings.seed, step, n_views,
+                                                                   settings.views_per_step)
             loss, grads = render_loss(setup.scene, setup.params, fitted, step_sensors, step_targets,
                                       views, settings.spp, settings.seed, step, loss_fn)
             latent_grads = {}

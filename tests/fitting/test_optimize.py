@@ -267,3 +267,17 @@ def test_batched_views_need_one_image_size(tmp_path):
     write_image(folder / "v1.exr", np.repeat(read_image(folder / "v1.exr"), 2, axis=1))  # 16 x 8
     with pytest.raises(ConfigError, match="batch_views: a batch needs views of one size"):
         fit(images_config(folder, batch_views=True))
+
+
+@pytest.mark.parametrize("options,ratio", [({}, 0.7), ({"smoothing": 1.0}, 0.8),
+                                           ({"smoothing": 1.0, "adam_normalise": "map"}, 0.8)])
+def test_a_roughness_map_fit_lowers_its_error(options, ratio):
+    """The plain loop and the Sobolev-preconditioned one (fitting/precondition.py, slower by design: it damps
+    the high frequencies of each step) both move a map the right way."""
+    config = make_config(sphere_scene(stripes()), ["roughness"], res=24, views=4, iterations=40, spp=8,
+                         start_resolution=8, max_resolution=8, lr=0.1, **options)
+    result = fit(config)
+    err = result.report["params"]["roughness"]
+    assert result.status == "completed"
+    assert err["rmse_seen"] < ratio * err["rmse_initial"], err
+    assert 0 < err["resolved_fraction"] <= err["seen_fraction"] and "rmse_resolved" in err
