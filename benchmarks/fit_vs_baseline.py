@@ -68,10 +68,11 @@ def case_metalness():
         "config": {
             "scene": {"scene_dict": lambda: scenes.preset("phong_metalness", metalness=str(path)), "max_depth": 2},
             "target": {"views": 8, "resolution": 96, "spp": 64, "held_out": 2, "elevation": [-30, 50]},
-            # The maze has no content below 32² (measured: levels 8-16 learn nothing) and its edges need 128²:
-            # under this metric a perfect 64² map scores 0.10, a 128² one 0.04. Measured in 60 s: 0.095 with
-            # 32-64-128 against 0.111 with the automatic 8-16-32-64 (6 pixels per texel allows 64²).
-            "fit": {"params": ["metalness"], "metric_resolution": 64, "start_resolution": 32,
+            # The maze has no content below 32² (measured: levels 8-32 learn little) and its edges need 128²:
+            # under this metric a perfect 64² map scores 0.10, a 128² one 0.04. Measured in 60 s: 0.111 with
+            # the automatic 8-16-32-64 (6 pixels per texel allows 64²), 0.091-0.098 with 32-64-128, 0.083
+            # with 64-128, 0.095 with 128² alone.
+            "fit": {"params": ["metalness"], "metric_resolution": 64, "start_resolution": 64,
                     "max_resolution": 128}},
     }
 
