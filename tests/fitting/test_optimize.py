@@ -252,8 +252,8 @@ def test_uniform_adam_keeps_the_shape_of_a_step():
 def test_batched_views_recover_a_constant_roughness():
     """All views in one `batch` render per step: the start's error of 0.3 falls ten-fold.
 
-    Measured over seeds 3-5 at 40 and 60 steps: 0.281-0.315, so the tolerance is 0.03, not the 0.02 of
-    the view-by-view test (which averages four renders' worth of independent noise per step)."""
+    Measured over seeds 3-5 at 40 and 60 steps: 0.281-0.315 (Adam's constant rate keeps a constant
+    moving by about 0.02 at 8 spp), so the tolerance is 0.03."""
     config = make_config(sphere_scene(0.3), ["roughness"], res=20, views=4, iterations=40, spp=8,
                          batch_views=True, init={"roughness": 0.6})
     result = fit(config)
