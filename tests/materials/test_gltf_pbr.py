@@ -246,12 +246,13 @@ def test_traverse_declares_the_fittable_parameters():
 
 # ----------------------------------------------------------------------------- in a renderer
 
-def test_renders_and_differentiates_in_a_path_tracer():
+def render_ball_under_white_sky(bsdf):
+    """A ball under a uniform white sky through `prb`: (image as numpy, d mean / d roughness)."""
     scene = mi.load_dict({
         "type": "scene", "integrator": {"type": "prb", "max_depth": 3},
         "sensor": front_sensor(),
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
-        "ball": {"type": "sphere", "bsdf": pbr(0.5, 0.5)},
+        "ball": {"type": "sphere", "bsdf": bsdf},
     })
     params = mi.traverse(scene)
     key = "ball.bsdf.roughness.value"
@@ -259,9 +260,13 @@ def test_renders_and_differentiates_in_a_path_tracer():
     params.update()
     image = mi.render(scene, params, spp=4, seed=1)
     arr = np.array(image)
-    assert np.all(np.isfinite(arr)) and arr.mean() > 0.1, f"image mean {arr.mean()}"
     dr.backward(dr.mean(image, axis=None))
-    grad = dr.grad(params[key])
+    return arr, dr.grad(params[key])
+
+
+def test_renders_and_differentiates_in_a_path_tracer():
+    arr, grad = render_ball_under_white_sky(pbr(0.5, 0.5))
+    assert np.all(np.isfinite(arr)) and arr.mean() > 0.1, f"image mean {arr.mean()}"
     assert np.isfinite(grad[0]) and grad[0] != 0, f"d mean / d roughness = {grad}"
 
 
@@ -383,21 +388,8 @@ def test_energy_conserving_gradient_of_a_roughness_map_matches_finite_difference
 
 
 def test_energy_conserving_renders_and_differentiates_in_a_path_tracer():
-    scene = mi.load_dict({
-        "type": "scene", "integrator": {"type": "prb", "max_depth": 3},
-        "sensor": front_sensor(),
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
-        "ball": {"type": "sphere", "bsdf": pbr(0.5, 0.0, **EC)},
-    })
-    params = mi.traverse(scene)
-    key = "ball.bsdf.roughness.value"
-    dr.enable_grad(params[key])
-    params.update()
-    image = mi.render(scene, params, spp=4, seed=1)
-    arr = np.array(image)
+    arr, grad = render_ball_under_white_sky(pbr(0.5, 0.0, **EC))
     # A white-ish furnace: a non-emitting ball under a uniform sky cannot be brighter than the sky.
     assert np.all(np.isfinite(arr)) and 0.1 < arr.mean() and arr.max() < 1.5, \
         f"image mean {arr.mean()}, max {arr.max()}"
-    dr.backward(dr.mean(image, axis=None))
-    grad = dr.grad(params[key])
     assert np.isfinite(grad[0]) and grad[0] != 0, f"d mean / d roughness = {grad}"

@@ -74,6 +74,18 @@ def quad(positions=QUAD_POSITIONS, normals=QUAD_NORMALS, uvs=QUAD_UVS, indices=Q
     return doc, blob.finish()
 
 
+def add_attribute(doc, blob, name, values, kind):
+    """Append float32 ``values`` to the blob as a new view and accessor, used as the quad's attribute ``name``."""
+    values = np.ascontiguousarray(values, np.float32)
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": values.nbytes})
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126,
+                             "count": len(values), "type": kind})
+    blob = blob + values.tobytes()
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["meshes"][0]["primitives"][0]["attributes"][name] = len(doc["accessors"]) - 1
+    return doc, blob
+
+
 def png_bytes(rgb_u8) -> bytes:
     from PIL import Image
 

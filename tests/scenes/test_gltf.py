@@ -11,7 +11,7 @@ import pytest
 import materials  # noqa: F401  (first: libLLVM, variant, plugins)
 import mitsuba as mi
 
-from gltf_fixtures import QUAD_POSITIONS, glb_bytes, png_bytes, quad, with_texture, write_glb, write_gltf
+from gltf_fixtures import QUAD_POSITIONS, add_attribute, glb_bytes, png_bytes, quad, with_texture, write_glb, write_gltf
 from scenes import AssetError
 from scenes.gltf import load_gltf, read_gltf
 from scenes.images import read_image, write_image
@@ -636,15 +636,8 @@ def test_material_mapping(tmp_path):
 
 
 def test_texcoord_1_and_texture_transform(tmp_path):
-    doc, blob = quad()
     uv1 = np.array([[0, 0], [2, 0], [2, 2], [0, 2]], np.float32)
-    offset = len(blob)
-    blob = blob + uv1.tobytes()
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": offset, "byteLength": uv1.nbytes})
-    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126, "count": 4,
-                             "type": "VEC2"})
-    doc["buffers"][0]["byteLength"] = len(blob)
-    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_1"] = len(doc["accessors"]) - 1
+    doc, blob = add_attribute(*quad(), "TEXCOORD_1", uv1, "VEC2")
     transform = {"offset": [0.25, 0.5], "rotation": 0.3, "scale": [2, 3]}
     doc = with_texture(doc, "t.png", texCoord=1, extensions={"KHR_texture_transform": transform})
     scene, _ = _load(write_gltf(tmp_path, doc, blob, files={"t.png": png_bytes(np.zeros((2, 2, 3)))}),
@@ -713,15 +706,7 @@ def test_normal_map_without_tangents_generates_them(tmp_path):
 
 
 def test_mirroring_node_flips_winding_and_handedness(tmp_path):
-    tangents = np.tile(np.array([1, 0, 0, 1], np.float32), (4, 1))
-    doc, blob = quad()
-    offset = len(blob)
-    blob = blob + tangents.tobytes()
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": offset, "byteLength": tangents.nbytes})
-    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126, "count": 4,
-                             "type": "VEC4"})
-    doc["buffers"][0]["byteLength"] = len(blob)
-    doc["meshes"][0]["primitives"][0]["attributes"]["TANGENT"] = len(doc["accessors"]) - 1
+    doc, blob = add_attribute(*quad(), "TANGENT", np.tile([1, 0, 0, 1], (4, 1)), "VEC4")
     doc["nodes"][0]["scale"] = [-1, 1, 1]
     scene, _ = _load(write_gltf(tmp_path, doc, blob), resolution=8, spp=1)
     params = mi.traverse(next(iter(_shapes(scene).values())))
