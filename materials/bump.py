@@ -44,12 +44,18 @@ import math
 import mitsuba as mi
 import drjit as dr
 
+from .fittable import Fittable
 from .frames import (PerturbedBSDF, check_keys, nested_bsdf, texture_channels, uv_tangent_frame,
                      vertex_tangent_frame)
 
 
 class Bump(PerturbedBSDF):
     """Height-map bump mapping by central differences (see the module docstring)."""
+
+    #: What a fitter may change (materials/fittable.py): the height is seen only through its differences,
+    #: and ``scale`` is per texel, so it follows the fitted map's resolution.
+    FITTABLE = {"height": Fittable(0.0, 1.0, offset_invariant=True, companion="scale"),
+                "scale": Fittable(0.0, 10.0)}
 
     def __init__(self, props):
         check_keys(props, "bump", {"bsdf", "height", "scale"})

@@ -63,6 +63,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .fittable import Fittable
+
 #: Face keys in OpenGL order (GL_TEXTURE_CUBE_MAP_POSITIVE_X + i).
 FACES = ("px", "nx", "py", "ny", "pz", "nz")
 #: Human description of each face, used in messages.
@@ -337,6 +339,9 @@ def np_cube_lookup(padded, d):
 
 class CubeMapEmitter(mi.Emitter):
     """Environment emitter holding six cube-map faces; see the module docstring."""
+
+    #: The faces' radiance (linear RGB, unbounded above) and its scale (materials/fittable.py).
+    FITTABLE = {"data": Fittable(0.0, 1000.0, color=True), "scale": Fittable(0.0, 1000.0)}
 
     def __init__(self, props):
         mi.Emitter.__init__(self, props)

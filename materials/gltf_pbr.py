@@ -98,6 +98,7 @@ import mitsuba as mi
 import drjit as dr
 
 from . import terms
+from .fittable import Fittable
 from .parameters import check_range, read_texture
 from .terms import mean3
 
@@ -109,6 +110,13 @@ _LAYERINGS = ("spec", "energy_conserving")
 
 class GltfPbrBSDF(mi.BSDF):
     """glTF 2.0 metallic-roughness BRDF; see the module docstring."""
+
+    #: What a fitter may change (materials/fittable.py). Roughness only reshapes reflections, a
+    #: second-order effect: measured on WaterBottle, its error rose from 0.095 (32²) to 0.16 (64²)
+    #: where metallic's fell, so a texel of it needs 4x the pixel observations.
+    FITTABLE = {"base_color": Fittable(0.0, 1.0, color=True), "metallic": Fittable(0.0, 1.0),
+                "roughness": Fittable(0.0, 1.0, signal_weight=0.25), "occlusion": Fittable(0.0, 1.0),
+                "metallic_roughness": Fittable(0.0, 1.0)}
 
     def __init__(self, props: mi.Properties):
         mi.BSDF.__init__(self, props)

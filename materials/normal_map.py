@@ -37,12 +37,16 @@ from __future__ import annotations
 import mitsuba as mi
 import drjit as dr
 
+from .fittable import Fittable
 from .frames import (PerturbedBSDF, check_keys, nested_bsdf, texture_channels, uv_tangent_frame,
                      vertex_tangent_frame)
 
 
 class NormalMap(PerturbedBSDF):
     """Tangent-space normal mapping (see the module docstring)."""
+
+    #: The encoded normals (RGB = 0.5 m + 0.5): data, not a colour (materials/fittable.py).
+    FITTABLE = {"normals": Fittable(0.0, 1.0)}
 
     def __init__(self, props):
         check_keys(props, "normal_map", {"bsdf", "normals", "flip_y"})

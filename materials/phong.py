@@ -52,6 +52,7 @@ import mitsuba as mi
 import drjit as dr
 
 from . import terms
+from .fittable import Fittable
 from .parameters import read_texture
 from .terms import mean3
 
@@ -63,6 +64,12 @@ SHININESS_MAX = 1e5
 
 class PhongBSDF(mi.BSDF):
     """The course's Phong family; see the module docstring."""
+
+    #: What a fitter may change (materials/fittable.py). The exponent, like a roughness, only reshapes
+    #: highlights: a weak signal per texel.
+    FITTABLE = {"diffuse": Fittable(0.0, 1.0, color=True), "specular": Fittable(0.0, 1.0),
+                "shininess": Fittable(1.0, 256.0, signal_weight=0.25), "metalness": Fittable(0.0, 1.0),
+                "metal_color": Fittable(0.0, 1.0, color=True), "occlusion": Fittable(0.0, 1.0)}
 
     def __init__(self, props: mi.Properties):
         mi.BSDF.__init__(self, props)
