@@ -11,8 +11,8 @@ from .optimize import FitError, FitResult, fit, run_fit_command
 
 
 def demo_fit(out_dir, seconds: float = 60) -> dict:
-    """A short fit on a procedural scene, for ``pbrfit demo``; see ``fitting.study.demo_fit``."""
-    from .study import demo_fit as _demo
+    """A short fit on a procedural scene, for ``pbrfit demo``; see ``fitting.demo_fit.demo_fit``."""
+    from .demo_fit import demo_fit as _demo
 
     return _demo(out_dir, seconds=seconds)
 

@@ -1,4 +1,4 @@
-"""Studies and the demo's short fit: charts of map error against time.
+"""The demo's short fit: a procedural roughness map on a sphere, with a truth | fit | error strip.
 
 ``demo_fit(out_dir, seconds=60)`` fits a procedural roughness map on a
 ``gltf_pbr`` sphere under the procedural sky (no asset needed) and writes the
