@@ -84,7 +84,7 @@ PLANE_VIEWS = {"views": 6, "resolution": 128, "spp": 64, "held_out": 1, "placeme
 
 def _mip_level(path, width):
     """A height map box-filtered to ``width`` texels across: the mip level a rasteriser samples at that size."""
-    from fitting.params import resize
+    from fitting.resample import resize
     from scenes.images import read_image
 
     image = read_image(path)[..., 0]
@@ -196,7 +196,7 @@ def run_case(name, case, quick: bool):
 
 def _as_metric(value, fp):
     """A map as the metric sees it: bilinear up to 4x the metric resolution, box-averaged down to it."""
-    from fitting.params import resize
+    from fitting.resample import resize
 
     value = np.asarray(value, np.float64)
     value = value[..., None] if value.ndim == 2 else value

@@ -1,13 +1,16 @@
 """pbrfit's inverse rendering: recover material maps from target renders.
 
 ``fit(config) -> FitResult`` with ``config = load_config("fit.toml")``; the
-parts (parameterisation, losses, regularisers, views, metrics) are separate
-modules chosen by name in the config. See docs/fitting.md.
+parts (problem, parameters, latents, step, state, outputs) are separate
+modules, and ``fitting/optimize.py`` is the short loop over them. See
+docs/fitting.md and docs/architecture.md.
 """
 import materials  # noqa: F401  (first: Dr.Jit's libLLVM and the variant)
 
 from .config import ConfigError, FitConfig, FitSettings, SceneConfig, TargetConfig, config_from_dict, load_config
-from .optimize import FitError, FitResult, fit, run_fit_command
+from .optimize import FitResult, fit
+from .problem import Problem
+from .state import FitError
 
 
 def demo_fit(out_dir, seconds: float = 60) -> dict:
@@ -18,4 +21,4 @@ def demo_fit(out_dir, seconds: float = 60) -> dict:
 
 
 __all__ = ["fit", "FitConfig", "FitSettings", "SceneConfig", "TargetConfig", "FitResult", "FitError",
-           "ConfigError", "load_config", "config_from_dict", "run_fit_command", "demo_fit"]
+           "ConfigError", "Problem", "load_config", "config_from_dict", "demo_fit"]

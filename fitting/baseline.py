@@ -16,42 +16,36 @@ import numpy as np
 import mitsuba as mi
 import drjit as dr
 
-from .metrics import map_rmse
-from .optimize import _Setup, set_companions
+from .problem import Problem
 
 
 def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05, spp: int = 8,
                  max_steps: int = 100_000) -> dict:
     """Run the naive loop for ``seconds`` (compilation excluded); return its error history and maps."""
-    setup = _Setup(config, None, reuse_targets=False)
-    params = setup.params
+    problem = Problem.build(config)
+    params = problem.params
     opt = mi.ad.Adam(lr=lr)
-    for fp in setup.fitted:
+    for fp in problem.fitted:
         shape = (resolution, resolution, fp.channels) if fp.kind == "map" else None
         opt[fp.key] = mi.TensorXf(np.full(shape, 0.5, np.float32)) if shape else type(params[fp.key])(0.5)
     # The one concession: a bump height's `scale` follows the map's resolution (as pbrfit does), or a
     # 256² map could not even express the target's slopes and the comparison would measure a convention.
-    for fp in setup.fitted:
-        set_companions(params, fp, resolution)
+    for fp in problem.fitted:
+        if fp.companion_key:
+            params[fp.companion_key] = mi.Float(fp.companion_value(resolution))
     params.update(opt)
 
-    def errors():
-        out = {}
-        for fp in setup.fitted:
-            if fp.truth is None:
-                continue
-            value = np.asarray(opt[fp.key].numpy(), np.float64)
-            truth = fp.truth_metric if fp.kind == "map" else fp.truth
-            out[fp.name] = map_rmse(value, truth, fp.metric_coverage, fp.metric_shape, fp.offset_invariant)["rmse"]
-        return out
+    def errors(resolved=False):
+        return problem.map_errors({fp.key: np.asarray(opt[fp.key].numpy(), np.float64) for fp in problem.fitted},
+                                resolved=resolved)
 
     def step(i):
-        sensor = setup.sensors[i % len(setup.sensors)]
-        image = mi.render(setup.scene, params, sensor=sensor, spp=spp, seed=i)
-        loss = dr.mean(dr.square(image - setup.target_tensors[i % len(setup.sensors)]).array)
+        sensor = problem.sensors[i % len(problem.sensors)]
+        image = mi.render(problem.scene, params, sensor=sensor, spp=spp, seed=i)
+        loss = dr.mean(dr.square(image - problem.target_tensors[i % len(problem.sensors)]).array)
         dr.backward(loss)
         opt.step()
-        for fp in setup.fitted:
+        for fp in problem.fitted:
             opt[fp.key] = dr.clip(opt[fp.key], 0.0, 1.0)  # the clamp after each step
         params.update(opt)
         return float(loss.numpy().ravel()[0])
@@ -74,12 +68,10 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
         history.append({"step": i, "t": now, "loss": loss, "map_error": errors()})
         if now >= seconds:
             break
-    maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in setup.fitted}
-    resolved = {fp.name: map_rmse(maps[fp.name], fp.truth_metric, fp.metric_coverage, fp.metric_shape,
-                                  fp.offset_invariant, mask=fp.resolved)["rmse"]
-                for fp in setup.fitted if fp.truth is not None and fp.kind == "map" and fp.resolved.any()}
+    maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in problem.fitted}
+    resolved = errors(resolved=True)
     return {"history": history, "maps": maps, "steps": i, "seconds": history[-1]["t"],
-            "final": history[-1]["map_error"], "rmse_resolved": resolved, "setup": setup}
+            "final": history[-1]["map_error"], "rmse_resolved": resolved, "problem": problem}
 
 
 __all__ = ["baseline_fit"]

@@ -4,7 +4,7 @@
     pbrfit render --model FILE.glb|FILE.gltf [--skybox DIR | --env FILE] --out FILE
     pbrfit presets
     pbrfit demo --out DIR
-    pbrfit fit CONFIG.toml --out DIR [--resume]
+    pbrfit fit CONFIG.toml --out DIR [--resume | --overwrite]
 
 User mistakes (a missing or unreadable file, an unknown preset, a bad size)
 print one line, ``pbrfit: error: ...``, and exit with status 2; nothing is
@@ -61,7 +61,9 @@ def _parser() -> argparse.ArgumentParser:
     fit = commands.add_parser("fit", help="fit material maps to target images, from a TOML config")
     fit.add_argument("config", type=Path)
     fit.add_argument("--out", type=Path, required=True)
-    fit.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    again = fit.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    again.add_argument("--overwrite", action="store_true", help="start again in an --out that holds another fit")
     return parser
 
 
@@ -172,9 +174,30 @@ def _demo_command(args) -> int:
 
 
 def _fit_command(args) -> int:
-    from . import run_fit_command
+    """``pbrfit fit``: 0 done, 1 diverged, 2 a user error, 130 interrupted (resume later)."""
+    from scenes.errors import AssetError
 
-    return int(run_fit_command(args.config, args.out, resume=args.resume))
+    from . import ConfigError, FitError, fit, load_config
+
+    try:
+        config = load_config(args.config)
+        result = fit(config, args.out, resume=args.resume, overwrite=args.overwrite)
+    except (ConfigError, AssetError, FitError) as error:
+        return _fail(error)
+    except KeyboardInterrupt:  # while the targets render or the kernels compile: there is nothing to resume yet
+        print("pbrfit: interrupted before the first step; nothing saved", file=sys.stderr)
+        return 130
+    if result.status == "interrupted":
+        print(f"pbrfit: {result.message}", file=sys.stderr)
+        return 130
+    if result.status == "diverged":
+        print(f"pbrfit: error: {result.message}", file=sys.stderr)
+        return 1
+    errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"
+                     for n, p in result.report["params"].items() if p.get("rmse_seen") is not None)
+    print(f"pbrfit: done in {result.report['seconds']:.1f} s, {result.report['iterations']} steps"
+          + (f"; {errs}" if errs else "") + f"; outputs in {args.out} (open {Path(args.out) / 'index.html'})")
+    return 0
 
 
 def main(argv=None) -> int:

@@ -181,6 +181,9 @@ def _write_index(out: Path, entries: list[Entry], fit_section: dict | None) -> P
         body.append(f"<h2>{html.escape(fit_section.get('title', 'Short fit'))}</h2>")
         if "error" in fit_section:
             body.append(f"<div class='error'>{html.escape(fit_section['error'])}</div>")
+        if fit_section.get("page"):
+            page_link = html.escape(f"fit/{fit_section['page']}")
+            body.append(f"<p>The fit's own page: <a href='{page_link}'>{page_link}</a></p>")
         body.append("<div class='grid'>")
         for image in fit_section.get("images", []):
             body.append(f"<figure><img src='fit/{html.escape(image)}'><figcaption>{html.escape(image)}</figcaption></figure>")

@@ -15,6 +15,7 @@ import materials  # noqa: F401
 
 from .config import config_from_dict
 from .optimize import fit
+from .resample import resize
 
 
 def demo_scene() -> dict:
@@ -40,8 +41,6 @@ def demo_config(seconds: float = 60) -> "FitConfig":  # noqa: F821
 def _strip(path: Path, truth, fitted, coverage):
     """truth | fit | |error| (seen texels), nearest-upsampled to the truth's size."""
     from scenes.images import write_data_png
-    from .params import resize
-
     t = np.asarray(truth)[..., 0]
     f = resize(np.asarray(fitted), t.shape)[..., 0]
     seen = resize(np.asarray(coverage, np.float64), t.shape) > 0
@@ -53,9 +52,9 @@ def demo_fit(out_dir, seconds: float = 60) -> dict:
     """Run the short demo fit into ``out_dir``; return {"title", "images", "figures"} for the index page."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result = fit(demo_config(seconds), out)
+    result = fit(demo_config(seconds), out, overwrite=True)  # the demo owns its folder
     fp = result.params[0]
-    _strip(out / "roughness_truth_fit_error.png", fp.truth, fp.estimate(), fp.coverage)
+    _strip(out / "roughness_truth_fit_error.png", fp.truth, result.maps["roughness"], fp.coverage)
     p = result.report["params"]["roughness"]
     images = ["loss.png", "roughness_truth_fit_error.png"] + sorted(
         str(x.relative_to(out)) for x in (out / "renders").glob("*.png"))
@@ -66,7 +65,7 @@ def demo_fit(out_dir, seconds: float = 60) -> dict:
                "held-out PSNR (dB)": {k: round(v, 2) for k, v in result.report["held_out_psnr"].items()},
                "status": result.status}
     return {"title": "Short fit: a roughness map on a gltf_pbr sphere (truth | fit | 4x error)",
-            "images": images, "figures": figures}
+            "images": images, "figures": figures, "page": "index.html"}
 
 
 __all__ = ["demo_fit", "demo_scene", "demo_config"]

@@ -220,24 +220,6 @@ def make_sensor(origin, target, up, fov, width, height, spp=1, to_world=None):
                          "sampler": {"type": "independent", "sample_count": int(spp)}})
 
 
-def batch_sensor(sensors) -> "mi.Sensor":
-    """All ``sensors`` as one Mitsuba ``batch`` sensor: their images side by side in one film, in order.
-
-    One render call then covers every view: the per-call cost of the differentiable integrator (tracing
-    its Python loop, launching its kernels: tens of ms) is paid once per step instead of once per view.
-    The views must share one resolution.
-    """
-    sizes = {tuple(int(v) for v in s.film().size()) for s in sensors}
-    if len(sizes) != 1:
-        raise ValueError(f"a batch needs views of one size, got {sorted(sizes)}")
-    (width, height), = sizes
-    children = {f"view_{i:03d}": s for i, s in enumerate(sensors)}
-    return mi.load_dict({"type": "batch", **children,
-                         "film": {"type": "hdrfilm", "width": width * len(sensors), "height": height,
-                                  "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                         "sampler": {"type": "independent", "sample_count": 1}})
-
-
 def place_cameras(scene, keys, target_config) -> tuple[list, list]:
     """Fitted and held-out sensors around the shapes that carry ``keys``."""
     t = target_config
@@ -351,6 +333,6 @@ def splat_counts(uv, shape) -> np.ndarray:
     return counts
 
 
-__all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor", "batch_sensor",
+__all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor",
            "render_targets", "load_targets", "uv_observations", "splat_counts", "shapes_for_key",
            "bounding_sphere", "view_directions"]

@@ -6,7 +6,7 @@ import materials  # noqa: F401
 import drjit as dr
 import mitsuba as mi
 
-from fitting import losses, regularizers
+from fitting import losses
 
 
 @pytest.mark.parametrize("name", ["l2", "l1", "relative", "tonemapped"])
@@ -33,24 +33,3 @@ def test_l2_value_and_gradient(rng):
 def test_unknown_loss_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown loss 'l3'"):
         losses.get("l3")
-
-
-@pytest.mark.parametrize("name", ["tv", "smooth"])
-def test_regularizer_gradient_matches_finite_differences(name, rng):
-    fn = regularizers.get(name)
-    m = rng.uniform(size=(5, 6, 2))
-    value, grad = fn(m)
-    h = 1e-6
-    for idx in [(0, 0, 0), (2, 3, 1), (4, 5, 0)]:
-        up, down = m.copy(), m.copy()
-        up[idx] += h
-        down[idx] -= h
-        fd = (fn(up)[0] - fn(down)[0]) / (2 * h)
-        assert np.isclose(grad[idx], fd, rtol=1e-4, atol=1e-9), f"{name} gradient at {idx}: {grad[idx]} vs {fd}"
-
-
-def test_regularizers_vanish_on_constant_maps():
-    m = np.full((4, 4, 1), 0.3)
-    assert regularizers.smooth(m)[0] == 0.0
-    assert regularizers.tv(m)[0] == pytest.approx(regularizers.TV_EPS)
-    assert np.allclose(regularizers.tv(m)[1], 0.0)

@@ -36,25 +36,33 @@ def make_config(scene, params, res=16, views=4, iterations=30, **fit_options):
 
 
 def test_whole_loss_gradient_matches_finite_differences():
-    """d loss / d latent by Dr.Jit (render, L2, sigmoid chain rule) against central differences."""
+    """d loss / d latent by Dr.Jit (render, L2, the sigmoid's chain rule) against central differences."""
+    import drjit as dr
+    from fitting.latents import Latents
+    from fitting.problem import Problem
+    from fitting.step import render_loss
+
     config = make_config(sphere_scene(0.25, "roughconductor"), ["alpha"], res=16, views=2,
                          init={"alpha": 0.45})
-    setup = optimize._Setup(config, None, reuse_targets=False)
-    fp = setup.fitted[0]
+    problem = Problem.build(config)
+    fp = problem.fitted[0]
     assert fp.kind == "constant"
+    latents = Latents(problem.fitted, 0.8, 0.99)
+    latents.set_physical(fp, problem.start_value(fp), 0)
+    x0 = np.asarray(latents.latent(fp.key).numpy(), np.float64)
 
     def loss_and_grad(spp, seed):
-        loss, grads = optimize.render_loss(setup.scene, setup.params, setup.fitted, setup.sensors,
-                                           setup.target_tensors, [0, 1], spp, seed, 0, losses.l2)
-        return loss, fp.latent_gradient(grads[fp.key])[0]
+        loss = render_loss(problem, latents, [0, 1], spp, seed, 0, losses.l2)
+        grad = float(dr.grad(latents.latent(fp.key)).numpy().ravel()[0])
+        latents.clear_gradients()
+        return float(loss[0]), grad
 
     ad = np.mean([loss_and_grad(128, s)[1] for s in range(4)])
-    x0, h = fp.latent.copy(), 0.05
-    fp.latent = x0 + h
+    h = 0.05
+    latents.set_latent(fp.key, x0 + h)
     up = loss_and_grad(512, 11)[0]
-    fp.latent = x0 - h
+    latents.set_latent(fp.key, x0 - h)
     down = loss_and_grad(512, 11)[0]
-    fp.latent = x0
     fd = (up - down) / (2 * h)
     assert ad > 0, "alpha starts above the truth: the loss must grow with it"
     assert abs(ad - fd) < 0.15 * abs(fd), f"AD gradient {ad:.4g} vs finite differences {fd:.4g}"
@@ -85,8 +93,10 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
     whole = fit(cfg(), tmp_path / "whole")
     first = fit(cfg(), tmp_path / "split", stop_after=3)
     assert first.status == "interrupted" and "--resume" in first.message
-    state = json.loads((tmp_path / "split" / "checkpoint" / "state.json").read_text())
-    assert state["step"] == 3
+    from fitting.state import read_checkpoint
+
+    meta, _ = read_checkpoint(tmp_path / "split" / "checkpoint")
+    assert meta["state"]["step"] == 3
     second = fit(cfg(), tmp_path / "split", resume=True)
     assert second.status == "completed" and second.report["iterations"] == 8
     a, b = whole.maps["roughness"], second.maps["roughness"]
@@ -96,7 +106,7 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
     lb = [h["loss"] for h in second.report["history"]]
     assert len(la) == len(lb) == 8 and np.allclose(la, lb, rtol=1e-3)
     for name in ("maps/roughness.exr", "maps/roughness.png", "coverage.exr", "report.json", "loss.png",
-                 "renders/view_00.png"):
+                 "renders/view_00.png", "index.html"):
         assert (tmp_path / "split" / name).is_file(), f"{name} not written"
 
 
@@ -144,30 +154,6 @@ def test_coverage_sees_the_front_half_of_a_sphere():
     # The sphere's disc: angular radius asin(1/4), in pixels against the half-width tan(20 deg) = 24 px.
     disc = 24 * np.tan(np.arcsin(0.25)) / np.tan(np.radians(20))
     assert len(uv) == pytest.approx(np.pi * disc ** 2, rel=0.05), "one observation per pixel on the sphere"
-
-
-def test_answer_is_the_estimate_the_held_out_views_chose():
-    result = fit(make_config(sphere_scene(stripes()), ["roughness"], iterations=6, start_resolution=4,
-                             max_resolution=8, select="held_out", select_every=2))
-    report = result.report
-    assert report["selection"] == "held_out" and report["selected_step"] in (2, 4, 6)
-    losses_seen = [h["held_out_loss"] for h in report["history"] if "held_out_loss" in h]
-    assert len(losses_seen) == 3
-    assert report["best_held_out_loss"] == min(losses_seen), "the answer is the best held-out estimate"
-    fp = result.params[0]
-    assert np.array_equal(result.maps["roughness"], fp.selected)
-
-
-def test_ladder_split_follows_texel_counts():
-    from fitting.optimize import level_for
-
-    levels = [8, 16, 32, 64]  # texel shares 64, 256, 1024, 4096 of 5440
-    ends = np.cumsum(np.array(levels, float) ** 2) / np.sum(np.array(levels, float) ** 2)
-    assert [level_for(p, levels, "texels") for p in (0.0, ends[0] - 1e-9, ends[0] + 1e-9, ends[2] - 1e-9, ends[2] + 1e-9,
-                                           1.0)] == [0, 0, 1, 2, 3, 3]
-    assert level_for(0.3, [32]) == 0
-    # "half": the finest level takes the second half; the others share the first equally.
-    assert [level_for(p, levels, "half") for p in (0.0, 0.2, 0.4, 0.5, 0.9)] == [0, 1, 2, 3, 3]
 
 
 def _photographs(folder, roughness=0.3, count=5, res=20):
@@ -231,56 +217,49 @@ def test_images_path_errors_name_the_file(tmp_path):
 
 
 def test_height_maps_step_linearly_and_other_maps_through_a_sigmoid():
+    from fitting.problem import Problem
+
     scene = sphere_scene(stripes())
     scene["ball"]["bsdf"] = {"type": "bump", "height": bitmap_texture(stripes()[..., None], "linear", 1),
                              "bsdf": scene["ball"]["bsdf"]}
     config = make_config(scene, ["height", "roughness"], iterations=1)
-    setup = optimize._Setup(config, None, reuse_targets=False)
-    mappings = {fp.name: fp.mapping.name for fp in setup.fitted}
+    problem = Problem.build(config)
+    mappings = {fp.name: fp.mapping.name for fp in problem.fitted}
     assert mappings == {"height": "clamp", "roughness": "sigmoid"}
+    height = next(fp for fp in problem.fitted if fp.name == "height")
+    assert height.companion_key == "ball.bsdf.scale", "bump declares its per-texel scale as the height's companion"
+    assert height.companion_value(8) == pytest.approx(height.companion_base * 8 / 16)
 
 
-def test_uniform_adam_keeps_the_shape_of_a_step():
-    adam = optimize.Adam(0.8, 0.99, uniform=True)
-    g = np.array([[1.0, 0.5], [0.25, -1.0]])
-    x, *_ = adam.step("k", np.zeros_like(g), g, 0.1)
-    np.testing.assert_allclose(x, -0.1 * g, rtol=1e-6)  # first step: m/sqrt(v) with one v for the array
-    x, *_ = optimize.Adam(0.8, 0.99).step("k", np.zeros_like(g), g, 0.1)
-    np.testing.assert_allclose(np.abs(x), 0.1, rtol=1e-6)  # per-texel Adam: a sign step
-
-
-def test_batched_views_recover_a_constant_roughness():
-    """All views in one `batch` render per step: the start's error of 0.3 falls ten-fold.
-
-    Measured over seeds 3-5 at 40 and 60 steps: 0.281-0.315 (Adam's constant rate keeps a constant
-    moving by about 0.02 at 8 spp), so the tolerance is 0.03."""
-    config = make_config(sphere_scene(0.3), ["roughness"], res=20, views=4, iterations=40, spp=8,
-                         batch_views=True, init={"roughness": 0.6})
-    result = fit(config)
-    value = float(result.maps["roughness"].ravel()[0])
-    assert result.status == "completed" and abs(value - 0.3) < 0.03, f"fitted roughness {value:.3f}, truth 0.3"
-
-
-def test_batched_views_need_one_image_size(tmp_path):
-    from fitting import ConfigError
-
-    folder = _photographs(tmp_path / "photos", count=3, res=8)
-    from scenes.images import read_image, write_image
-
-    write_image(folder / "v1.exr", np.repeat(read_image(folder / "v1.exr"), 2, axis=1))  # 16 x 8
-    with pytest.raises(ConfigError, match="batch_views: a batch needs views of one size"):
-        fit(images_config(folder, batch_views=True))
-
-
-@pytest.mark.parametrize("options,ratio", [({}, 0.7), ({"smoothing": 1.0}, 0.8),
-                                           ({"smoothing": 1.0, "adam_normalise": "map"}, 0.8)])
-def test_a_roughness_map_fit_lowers_its_error(options, ratio):
-    """The plain loop and the Sobolev-preconditioned one (fitting/precondition.py, slower by design: it damps
-    the high frequencies of each step) both move a map the right way."""
+def test_a_roughness_map_fit_lowers_its_error():
     config = make_config(sphere_scene(stripes()), ["roughness"], res=24, views=4, iterations=40, spp=8,
-                         start_resolution=8, max_resolution=8, lr=0.1, **options)
+                         start_resolution=8, max_resolution=8, lr=0.1)
     result = fit(config)
     err = result.report["params"]["roughness"]
     assert result.status == "completed"
-    assert err["rmse_seen"] < ratio * err["rmse_initial"], err
+    assert err["rmse_seen"] < 0.7 * err["rmse_initial"], err
     assert 0 < err["resolved_fraction"] <= err["seen_fraction"] and "rmse_resolved" in err
+
+
+def test_the_ladder_gives_the_finest_level_the_second_half():
+    from fitting.resample import level_for
+
+    levels = [8, 16, 32, 64]
+    assert [level_for(p, levels) for p in (0.0, 0.2, 0.4, 0.5, 0.9)] == [0, 1, 2, 3, 3]
+    assert level_for(0.3, [32]) == 0
+
+
+def test_a_constant_fitted_into_a_texture_is_scored_against_every_texel():
+    """The metric is one grid whatever the model: a constant's error is its distance to every seen texel of
+    the truth, not to the truth's mean."""
+    from fitting.problem import Problem
+
+    truth = stripes()
+    problem = Problem.build(make_config(sphere_scene(truth), ["roughness"], representation="constant"))
+    fp = problem.fitted[0]
+    assert fp.kind == "constant" and fp.metric_shape is not None
+    mean = float(np.mean(truth))
+    error = problem.map_errors({fp.key: np.array([mean])})["roughness"]
+    seen = fp.metric_coverage > 0
+    expected = np.sqrt(np.mean((fp.truth_metric[..., 0][seen] - mean) ** 2))
+    assert error == pytest.approx(expected, rel=1e-6) and error > 0.15, error

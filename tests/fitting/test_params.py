@@ -1,10 +1,12 @@
-"""Parameterisation: mappings round-trip, chain rule, resampling, the resolution ladder."""
+"""Parameterisation: mappings round-trip (numpy and Dr.Jit), resampling, the ladder, latents across levels."""
 import numpy as np
 import pytest
 
 import materials  # noqa: F401
-from fitting.params import (ClampMapping, FittedParam, SigmoidMapping, choose_finest, ladder, level_shape,
-                            make_mapping, resize, short_name)
+from materials.fittable import Fittable
+from fitting.mappings import ClampMapping, SigmoidMapping, make_mapping
+from fitting.params import FittedParam
+from fitting.resample import choose_finest, ladder, level_shape, resize
 
 
 @pytest.mark.parametrize("lo,hi", [(0.0, 1.0), (1.0, 256.0), (-0.5, 0.5)])
@@ -26,12 +28,21 @@ def test_sigmoid_inverse_of_bounds_is_finite():
 
 
 @pytest.mark.parametrize("name", ["sigmoid", "clamp"])
-def test_slope_matches_finite_differences(name, rng):
+def test_drjit_forward_equals_numpy_and_its_gradient_is_the_slope(name, rng):
+    """The step maps Dr.Jit latents: same values as numpy, and Dr.Jit's derivative matches finite differences."""
+    import drjit as dr
+    import mitsuba as mi
+
     m = make_mapping(name, 0.0, 2.0)
     x = rng.uniform(-3, 3, size=50) if name == "sigmoid" else rng.uniform(0.1, 1.9, size=50)
+    xd = mi.Float(x)
+    dr.enable_grad(xd)
+    y = m.forward(xd)
+    np.testing.assert_allclose(y.numpy(), m.forward(x), rtol=1e-5, atol=1e-6)
+    dr.backward(dr.sum(y))
     h = 1e-6
     fd = (m.forward(x + h) - m.forward(x - h)) / (2 * h)
-    assert np.allclose(m.slope(x), fd, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(dr.grad(xd).numpy(), fd, rtol=1e-4, atol=1e-6)
 
 
 def test_clamp_projects_back_into_range():
@@ -81,57 +92,60 @@ def test_choose_finest_stops_where_texels_lack_pixels():
 
 def _map_param(shape=(16, 16, 1)):
     return FittedParam(name="roughness", key="obj.bsdf.roughness.data", kind="map", channels=shape[2],
-                       mapping=SigmoidMapping(0.0, 1.0), full_shape=shape, levels=[4, 8, 16])
+                       value_type="tensor", declaration=Fittable(), mapping=SigmoidMapping(0.0, 1.0),
+                       full_shape=shape, truth=None, levels=[4, 8, 16])
 
 
-def test_fitted_param_levels_upsample_the_latent():
+def test_latents_move_across_levels_and_keep_a_constant():
+    from fitting.latents import Latents
+
     fp = _map_param()
-    fp.initialise(0.3)
-    assert fp.shape == (4, 4, 1)
-    fp.set_level(2)
-    assert fp.shape == (16, 16, 1)
-    assert np.allclose(fp.physical(), 0.3), "a constant map stays constant across levels"
+    latents = Latents([fp], 0.8, 0.99)
+    latents.set_physical(fp, fp.start_value(0.3, 0), 0)
+    assert latents.estimate(fp.key).shape == (4, 4, 1)
+    latents.set_level(fp, 2)
+    assert latents.estimate(fp.key).shape == (16, 16, 1)
+    assert np.allclose(latents.estimate(fp.key), 0.3, atol=1e-6), "a constant map stays constant across levels"
 
 
-def test_latent_gradient_is_the_chain_rule(rng):
-    fp = _map_param()
-    fp.latent = rng.normal(size=fp.shape)
-    weights = rng.normal(size=fp.shape)  # loss = sum(weights * physical)
-    analytic = fp.latent_gradient(weights)
-    h = 1e-6
-    x0 = fp.latent.copy()
-    fp.latent = x0 + h
-    up = np.sum(weights * fp.physical(), axis=None)
-    fp.latent = x0 - h
-    down = np.sum(weights * fp.physical(), axis=None)
-    fp.latent = x0
-    # Perturbing all texels at once: the sum of per-texel derivatives.
-    assert abs(analytic.sum() - (up - down) / (2 * h)) < 1e-5 * np.abs(analytic).sum()
+def test_the_first_adam_step_is_a_sign_step_at_the_rate():
+    """drjit.opt.Adam with bias correction: the first step moves every texel by the rate, whatever its gradient."""
+    import drjit as dr
+    import mitsuba as mi
+    from fitting.latents import Latents
+
+    fp = _map_param((4, 4, 1))
+    fp.levels = [4]
+    latents = Latents([fp], 0.8, 0.99)
+    latents.set_physical(fp, fp.start_value(0.5, 0), 0)
+    g = np.linspace(-1e-7, 2e-7, 16).reshape(4, 4, 1).astype(np.float32)
+    g[0, 0, 0] = 3e-8
+    dr.set_grad(latents.latent(fp.key), mi.TensorXf(g))
+    latents.step({fp.key: 0.1})
+    step = np.asarray(latents.latent(fp.key).numpy())
+    np.testing.assert_allclose(step, -0.1 * np.sign(g), rtol=1e-3)
 
 
-def test_constant_param_gradient_sums_texels():
-    fp = FittedParam(name="r", key="a.roughness.data", kind="constant", channels=1,
-                     mapping=SigmoidMapping(0.0, 1.0), full_shape=(1,))
-    fp.initialise(0.5)
-    g = fp.latent_gradient(np.ones((2, 2, 1)))
-    assert np.allclose(g, 4 * 0.25), "d/dx of 4 texels at sigmoid's centre (slope 1/4)"
+def test_a_checkpoint_round_trip_restores_latents_and_adam_state():
+    import drjit as dr
+    import mitsuba as mi
+    from fitting.latents import Latents
 
-
-def test_short_name():
-    assert short_name("obj.bsdf.roughness.data") == "roughness"
-    assert short_name("sphere.bsdf.metallic.value") == "metallic"
-    assert short_name("plane.bsdf.scale") == "scale"
-
-
-def test_sobolev_smoothing_inverts_i_plus_lambda_laplacian(rng):
-    from fitting.precondition import laplacian, smooth
-
-    a = rng.normal(size=(13, 21, 2))
-    b = rng.normal(size=(13, 21, 2))
-    for lam in (0.5, 7.0):
-        x = smooth(a, lam)
-        np.testing.assert_allclose(x + lam * laplacian(x), a, atol=1e-10)
-        assert abs(x.mean() - a.mean()) < 1e-12, "the mean (the constant mode) is kept"
-        assert np.std(np.diff(x, axis=1)) < np.std(np.diff(a, axis=1)), "high frequencies are damped"
-    assert abs(np.sum(smooth(a, 3.0) * b) - np.sum(a * smooth(b, 3.0))) < 1e-9, "self-adjoint"
-    np.testing.assert_array_equal(smooth(a, 0.0), a)
+    fp = _map_param((4, 4, 1))
+    fp.levels = [4]
+    a = Latents([fp], 0.8, 0.99)
+    a.set_physical(fp, fp.start_value(0.4, 0), 0)
+    rng = np.random.default_rng(1)
+    grads = [rng.normal(scale=1e-6, size=(4, 4, 1)).astype(np.float32) for _ in range(3)]
+    for g in grads[:2]:
+        dr.set_grad(a.latent(fp.key), mi.TensorXf(g))
+        a.step({fp.key: 0.05})
+        a.fold_average(0.9)
+    b = Latents([fp], 0.8, 0.99)
+    b.load_arrays(a.to_arrays(), dict(a.levels), dict(a.level_steps))
+    for latents in (a, b):
+        dr.set_grad(latents.latent(fp.key), mi.TensorXf(grads[2]))
+        latents.step({fp.key: 0.05})
+        latents.fold_average(0.9)
+    np.testing.assert_allclose(b.latent(fp.key).numpy(), a.latent(fp.key).numpy(), rtol=1e-6)
+    np.testing.assert_allclose(b.estimate(fp.key), a.estimate(fp.key), rtol=1e-6)

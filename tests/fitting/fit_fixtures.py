@@ -1,0 +1,39 @@
+"""Tiny fit scenes shared by the fitting tests (a sphere under the procedural sky, 16² views)."""
+import numpy as np
+
+from fitting import config_from_dict
+from scenes.images import bitmap_texture
+
+
+def sphere_scene(roughness=0.3, bsdf="principled"):
+    """A sphere under the procedural sky; roughness a float (a `.value` parameter) or an (h, w) map."""
+    rough = bitmap_texture(np.asarray(roughness, np.float32)[..., None], "linear", 1) \
+        if np.ndim(roughness) == 2 else float(roughness)
+    if bsdf == "roughconductor":
+        material = {"type": "roughconductor", "material": "Au", "alpha": rough}
+    else:
+        material = {"type": "principled", "base_color": {"type": "rgb", "value": [0.8, 0.6, 0.3]},
+                    "metallic": 1.0, "roughness": rough}
+    return {"ball": {"type": "sphere", "bsdf": material}}
+
+
+def stripes(n=16):
+    m = np.full((n, n), 0.25, np.float32)
+    m[:, n // 2:] = 0.6
+    return m
+
+
+def make_config(scene, params, res=16, views=4, iterations=30, **fit_options):
+    fit_table = {"params": params, "iterations": iterations, "spp": 2, "views_per_step": 2, "progress": False,
+                 "checkpoint_every": 2, "seed": 3}
+    fit_table.update(fit_options)
+    return config_from_dict({
+        "scene": {"scene_dict": scene, "environment": "sky", "max_depth": 2},
+        "target": {"views": views, "resolution": res, "spp": 32, "held_out": 1, "elevation": [0, 40]},
+        "fit": fit_table})
+
+
+def map_config(iterations=8, **options):
+    """A roughness map on a 4-8 ladder: small, but it changes level, so checkpoints hold two shapes."""
+    return make_config(sphere_scene(stripes()), ["roughness"], iterations=iterations, start_resolution=4,
+                       max_resolution=8, **options)

@@ -1,0 +1,165 @@
+"""Nothing lost, nothing mixed: one atomic checkpoint, checked on load; a locked output folder; strict reports."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import materials  # noqa: F401
+
+from fit_fixtures import make_config, map_config, sphere_scene
+from fitting import FitError, fit
+from fitting.state import CHECKPOINT_NAME, read_checkpoint, write_checkpoint
+
+
+def _interrupted(tmp_path, steps=3, **options):
+    out = tmp_path / "out"
+    result = fit(map_config(**options), out, stop_after=steps)
+    assert result.status == "interrupted"
+    return out
+
+
+def test_the_checkpoint_is_one_file_and_resumes_to_the_uninterrupted_answer(tmp_path):
+    whole = fit(map_config(), tmp_path / "whole")
+    out = _interrupted(tmp_path)
+    files = sorted(p.name for p in (out / "checkpoint").iterdir())
+    assert files == [CHECKPOINT_NAME], f"one checkpoint file, no temporary left behind: {files}"
+    resumed = fit(map_config(), out, resume=True)
+    assert np.max(np.abs(resumed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
+
+
+def test_a_torn_or_mismatched_checkpoint_is_refused_in_one_line(tmp_path):
+    out = _interrupted(tmp_path, steps=5)  # past the 4 -> 8 ladder switch (at half of 8 steps)
+    folder = out / "checkpoint"
+    meta, arrays = read_checkpoint(folder)
+    key = "ball.bsdf.roughness.data"
+    assert meta["levels"][key] == 1 and arrays[f"latent::{key}"].shape == (8, 8, 1)
+    # Arrays of one step with the bookkeeping of another: a coarse latent while the meta says level 1.
+    torn = dict(arrays)
+    torn[f"latent::{key}"] = np.zeros((4, 4, 1), np.float32)
+    write_checkpoint(folder, {k: v for k, v in meta.items() if k != "format"}, torn)
+    with pytest.raises(FitError, match=r"state.npz: roughness's latent has shape \(4, 4, 1\), but its level 1"):
+        fit(map_config(), out, resume=True)
+    # A truncated file and an empty one.
+    good = dict(arrays)
+    write_checkpoint(folder, {k: v for k, v in meta.items() if k != "format"}, good)
+    data = (folder / CHECKPOINT_NAME).read_bytes()
+    (folder / CHECKPOINT_NAME).write_bytes(data[: len(data) // 2])
+    with pytest.raises(FitError, match=r"state.npz: damaged checkpoint"):
+        fit(map_config(), out, resume=True)
+    (folder / CHECKPOINT_NAME).write_bytes(b"")
+    with pytest.raises(FitError, match=r"state.npz: damaged checkpoint"):
+        fit(map_config(), out, resume=True)
+    # A checkpoint whose meta lacks an entry.
+    write_checkpoint(folder, {k: v for k, v in meta.items() if k not in ("format", "levels")}, good)
+    with pytest.raises(FitError, match=r"no 'levels'"):
+        fit(map_config(), out, resume=True)
+
+
+def test_a_resume_refuses_targets_that_are_not_the_checkpoints(tmp_path):
+    from scenes.images import read_image, write_image
+
+    out = _interrupted(tmp_path)
+    target = out / "targets" / "view_000.exr"
+    write_image(target, read_image(target, "linear") * 1.5)
+    with pytest.raises(FitError, match="targets differ from those the checkpoint was made with"):
+        fit(map_config(), out, resume=True)
+
+
+def test_a_failed_config_leaves_the_folder_as_it_was(tmp_path):
+    """A typo in a second config must not rewrite the targets of the interrupted fit in the same folder."""
+    from fitting import ConfigError
+
+    out = _interrupted(tmp_path)
+    before = {p: p.read_bytes() for p in (out / "targets").iterdir()}
+    bad = make_config(sphere_scene(0.3), ["roughnes"], iterations=2)
+    with pytest.raises((ConfigError, FitError)):
+        fit(bad, out, overwrite=True)
+    assert {p: p.read_bytes() for p in (out / "targets").iterdir()} == before
+    resumed = fit(map_config(), out, resume=True)
+    assert resumed.status == "completed"
+
+
+def test_a_fresh_fit_does_not_replace_a_checkpoint_silently(tmp_path):
+    out = _interrupted(tmp_path)
+    with pytest.raises(FitError, match="--resume, or start again with --overwrite"):
+        fit(map_config(), out)
+    assert fit(map_config(iterations=2), out, overwrite=True).status == "completed"
+
+
+def test_a_second_fit_into_a_locked_folder_is_refused_and_a_killed_one_leaves_no_lock(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = textwrap.dedent(f"""
+        import fcntl, os, sys, time
+        handle = open({str(out / '.pbrfit.lock')!r}, 'a+')
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        handle.write(str(os.getpid())); handle.flush()
+        print('locked', flush=True)
+        time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", holder], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        with pytest.raises(FitError, match=rf"another fit is writing to this folder \(pid {proc.pid}\)"):
+            fit(map_config(iterations=2), out)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert fit(map_config(iterations=2), out).status == "completed", "the kernel dropped the dead process's lock"
+
+
+def test_skipped_steps_do_not_skip_checkpoints(tmp_path):
+    """A NaN step at a checkpoint boundary is still followed by that checkpoint (every 2 steps here)."""
+    def inject(step, grads):
+        return {k: g * np.nan for k, g in grads.items()} if step == 1 else grads
+
+    out = tmp_path / "out"
+    result = fit(map_config(iterations=6), out, grad_hook=inject, stop_after=2)
+    assert result.status == "interrupted"
+    meta, _ = read_checkpoint(out / "checkpoint")
+    assert meta["state"]["step"] == 2 and meta["state"]["skipped_at"] == [1]
+
+
+def test_the_report_is_strict_json_even_without_a_truth(tmp_path):
+    """No NaN or Infinity in report.json (Python's json would write them; other readers refuse them)."""
+    out = tmp_path / "out"
+    fit(make_config(sphere_scene(0.3), ["roughness"], iterations=2), out)
+
+    def refuse(name):
+        raise ValueError(f"{name} in report.json")
+
+    json.loads((out / "report.json").read_text(), parse_constant=refuse)
+
+
+def test_the_divergence_guard_ignores_one_lucky_near_zero_loss():
+    """A single near-zero loss among noisy ones must not become the reference that stops a healthy fit."""
+    from types import SimpleNamespace
+
+    from fitting.optimize import FitRun, _Stop
+    from fitting.state import FitState
+
+    run = FitRun.__new__(FitRun)
+    run.settings = SimpleNamespace(divergence_factor=20.0)
+    run.state = FitState()
+    run.latents = SimpleNamespace(snapshot=lambda: {})
+    rng = np.random.default_rng(0)
+    losses = list(1e-3 * rng.uniform(0.5, 1.5, 120))
+    losses[30] = 3e-7
+    for i, loss in enumerate(losses):
+        run.state.step = i + 1
+        run.state.history.append({"loss": loss})
+        run._guard_divergence()  # must not raise
+    for i in range(60):
+        run.state.step += 1
+        run.state.history.append({"loss": 0.1})
+        try:
+            run._guard_divergence()
+        except _Stop as stop:
+            assert stop.status == "diverged" and "running median" in stop.message
+            break
+    else:
+        pytest.fail("a loss 100x above its running median's best must stop the fit")
