@@ -381,7 +381,7 @@ class _Writer:
                                                   run.problem.held_targets[i])
             if self.folder:
                 write_side_by_side(self.out / "renders", run.problem)
-        report = run.report(status, message, True, held_psnr, self.config_print)
+        report = run.report(status, message, status != "interrupted", held_psnr, self.config_print)
         if self.folder:
             meta, arrays = run.checkpoint(self.config_print)
             meta["target_counts"] = [len(run.problem.targets), len(run.problem.held_targets)]

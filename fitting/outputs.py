@@ -286,6 +286,12 @@ def _figure_rows(report: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def _stage(report: dict) -> str:
+    if report.get("status") == "interrupted":
+        return "interrupted: continue with --resume"
+    return "final" if report.get("final") else "written while the fit runs; reload to update"
+
+
 def write_index(out: Path, report: dict):
     """``index.html``: the report's figures, the maps, the curves and the renders, linking only files that exist
     (rewritten at every checkpoint, so it can be opened while the fit runs)."""
@@ -296,8 +302,7 @@ def write_index(out: Path, report: dict):
              "<style>body{font-family:sans-serif;margin:1.5em;max-width:1200px}img{max-width:100%;"
              "image-rendering:pixelated;border:1px solid #ccc}th{text-align:left;padding-right:1em}"
              "figure{display:inline-block;margin:0.4em;vertical-align:top}figcaption{font-size:85%}</style>",
-             "</head><body>", f"<h1>pbrfit fit</h1><p>{esc(report.get('status', ''))}"
-             f"{' (final)' if report.get('final') else ' (written while the fit runs; reload to update)'}</p>",
+             "</head><body>", f"<h1>pbrfit fit</h1><p>{esc(report.get('status', ''))} ({esc(_stage(report))})</p>",
              f"<table>{rows}</table>"]
 
     def figure(rel: str, caption: str, width: int | None = None):
