@@ -47,10 +47,14 @@ from .params import file_name
 from .problem import Problem
 from .resample import level_for
 from .state import CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, write_checkpoint
-from .step import render_loss, step_views
+from .step import ViewLoss, render_loss, step_views
 
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
+#: Record the step's kernels once and replay them (fitting/step.py). Off: measured here with Dr.Jit 1.5.0, the
+#: second frozen fit of a map in one process corrupts the heap and crashes (docs/performance.md has the
+#: reproducer); ``PBRFIT_FREEZE=1`` turns it on for experiments in a process that runs a single fit.
+FROZEN = os.environ.get("PBRFIT_FREEZE", "0") == "1"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
 
@@ -101,6 +105,7 @@ class FitRun:
         self.loss_fn = losses.get(self.settings.loss)
         self.grad_hook = grad_hook
         self.best = None
+        self.view_loss = ViewLoss(problem, self.loss_fn, self.settings.spp, frozen=FROZEN)
 
     # -------------------------------------------------------------- start / restore
     def start(self):
@@ -152,7 +157,8 @@ class FitRun:
                                             "resolution": fp.levels[level]})
         lr = s.lr * schedule(s.schedule, self.progress(), s.final_lr_fraction) * state.lr_scale
         views = step_views(s.seed, state.step, len(self.problem.sensors), s.views_per_step)
-        loss = render_loss(self.problem, self.latents, views, s.spp, s.seed, state.step, self.loss_fn)
+        loss = render_loss(self.problem, self.latents, views, s.spp, s.seed, state.step, self.loss_fn,
+                           self.view_loss)
         if self.grad_hook is not None:
             self._apply_hook()
         total = float(loss[0])
@@ -308,7 +314,7 @@ def _compile(run: FitRun):
         for attempt in range(2):  # the second, compiled, gives the pace the progress bar plans with
             t0 = time.perf_counter()
             render_loss(run.problem, run.latents, views, run.settings.spp, run.settings.seed + 999_983 + attempt,
-                        0, run.loss_fn)
+                        0, run.loss_fn, run.view_loss)
             run.latents.clear_gradients()
             dr.sync_thread()
             run.step_seconds = time.perf_counter() - t0

@@ -1,13 +1,20 @@
 """One differentiable step's work: which views, which seeds, and the loss with its gradient on the latents.
 
-``render_loss`` puts each fitted parameter's physical value into the scene as
-a gradient-tracking *leaf*, renders the step's views one at a time (forward
-and backward seeds derived from (seed, step, view) and different from each
-other, so the adjoint's noise is independent of the residual's and the L2
-gradient stays unbiased), accumulates the loss's gradient on those leaves, and
-finally carries it through each mapping to its latent (Dr.Jit's chain rule,
-no host copy). One view's graph is alive at a time, so memory does not grow
-with the views per step.
+``render_loss`` renders the step's views one at a time. For each view it maps
+every latent to its physical value, puts that into the scene as a
+gradient-tracking *leaf*, renders (Mitsuba derives the adjoint pass's seed from
+the primal's by a hash, so the adjoint's noise is independent of the
+residual's and the L2 gradient stays unbiased), backpropagates the loss to the
+leaves and carries the gradient through each mapping to its latent (Dr.Jit's
+chain rule, no host copy). One view's graph is alive at a time.
+
+That per-view body can be *frozen* (``dr.freeze``): its kernels recorded once
+and replayed on later steps without tracing Python again. The seed is an opaque
+``UInt32`` and the view's sensor and target are arguments, so a new seed, view
+or learning rate replays the same recording; a ladder level changes the maps'
+shapes and gets its own recording. It is off by default (``fitting.optimize.FROZEN``):
+with Dr.Jit 1.5.0 a second frozen fit of a map in one process corrupted the
+heap (docs/performance.md).
 """
 from __future__ import annotations
 
@@ -17,10 +24,9 @@ import drjit as dr
 import mitsuba as mi
 
 
-def step_seeds(seed: int, step: int, view: int) -> tuple[int, int]:
-    """Forward and backward render seeds for (seed, step, view): distinct and decorrelated."""
-    base = (seed * 1_000_003 + step * 1_009 + view * 17) % (2 ** 31 - 1)
-    return int(base * 2 + 1), int(base * 2 + 2)
+def step_seeds(seed: int, step: int, view: int) -> int:
+    """The primal render seed for (seed, step, view), decorrelated across all three."""
+    return int((seed * 1_000_003 + step * 1_009 + view * 17) % (2 ** 31 - 1)) * 2 + 1
 
 
 def step_views(seed: int, step: int, count: int, per_step: int) -> list[int]:
@@ -30,31 +36,68 @@ def step_views(seed: int, step: int, count: int, per_step: int) -> list[int]:
     return sorted(rng.choice(count, size=k, replace=False).tolist())
 
 
-def render_loss(problem, latents, views, spp: int, seed: int, step: int, loss_fn):
-    """The mean loss over ``views`` (a Dr.Jit scalar, not read back); gradients land on the latents."""
-    values, leaves, widths = {}, {}, {}
-    for fp in problem.fitted:
-        value = fp.scene_value(latents.physical(fp.key))
-        leaf = dr.detach(value)
-        dr.enable_grad(leaf)
-        values[fp.key], leaves[fp.key] = value, leaf
-        if fp.kind == "map":
-            widths[fp.key] = fp.shape_at(latents.levels[fp.key])[1]
-    problem.put(leaves, widths)
-    total = mi.Float(0.0)
-    for v in views:
-        s_fwd, s_bwd = step_seeds(seed, step, v)
-        image = mi.render(problem.scene, problem.params, sensor=problem.sensors[v], seed=s_fwd, seed_grad=s_bwd,
-                          spp=spp)
-        loss = loss_fn(image, problem.target_tensors[v]) / len(views)
+class ViewLoss:
+    """The per-view body of a step, for one problem: ``(latents, target, sensor, seed) -> (loss, gradients)``."""
+
+    def __init__(self, problem, loss_fn, spp: int, frozen: bool = True):
+        self.problem, self.loss_fn, self.spp, self.frozen = problem, loss_fn, spp, frozen
+        self._recordings = {}
+
+    def function(self, scene, latents: dict, *args):
+        """The body, frozen once per set of latent shapes (one recording per ladder level): a replay at other
+        shapes would read a texture with the old resolution baked into its kernels."""
+        if not self.frozen:
+            return self._body(scene, latents, *args)
+        shapes = tuple((key, tuple(value.shape)) for key, value in latents.items())
+        if shapes not in self._recordings:
+            # ``state_fn``: the recording belongs to this problem (two fits in one process must never share one:
+            # seen, a second fit replayed kernels bound to the first one's freed scene and crashed).
+            owner = id(self)
+            self._recordings[shapes] = dr.freeze(self._body, warn_after=50, state_fn=lambda *a, **k: (owner,))
+        return self._recordings[shapes](scene, latents, *args)
+
+    @property
+    def recordings(self) -> int:
+        """How many times the frozen bodies were recorded (the rest of the calls replayed)."""
+        return sum(f.n_recordings for f in self._recordings.values())
+
+    def _body(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
+        # The scene is an argument (not reached through ``self``) so that a frozen call traverses its variables.
+        problem = self.problem
+        values, leaves = {}, {}
+        for fp in problem.fitted:
+            value = fp.scene_value(fp.mapping.forward(latents[fp.key]))
+            leaf = dr.detach(value)
+            dr.enable_grad(leaf)
+            values[fp.key], leaves[fp.key] = value, leaf
+        problem.put(leaves, widths)
+        image = mi.render(scene, problem.params, sensor=sensor, seed=seed, spp=self.spp)
+        loss = self.loss_fn(image, target) * weight
         dr.backward(loss)
-        total += dr.detach(loss)
-    # Chain rule from the scene values to the latents, in one backward traversal.
-    for key, value in values.items():
-        dr.set_grad(value, dr.grad(leaves[key]))
-        dr.enqueue(dr.ADMode.Backward, value)
-    dr.traverse(dr.ADMode.Backward)
+        for key, value in values.items():
+            dr.set_grad(value, dr.grad(leaves[key]))
+            dr.enqueue(dr.ADMode.Backward, value)
+        dr.traverse(dr.ADMode.Backward)
+        return dr.detach(loss), {key: dr.grad(latents[key]) for key in latents}
+
+
+def render_loss(problem, latents, views, spp: int, seed: int, step: int, loss_fn, view_loss: ViewLoss | None = None):
+    """The mean loss over ``views`` (a Dr.Jit scalar, not read back); gradients land on the latents."""
+    view_loss = view_loss or ViewLoss(problem, loss_fn, spp, frozen=False)
+    inputs = {key: latents.latent(key) for key in latents.fitted}
+    widths = {fp.key: fp.shape_at(latents.levels[fp.key])[1] for fp in problem.fitted if fp.kind == "map"}
+    weight = dr.opaque(mi.Float, 1.0 / len(views))
+    total, grads = mi.Float(0.0), None
+    for v in views:
+        loss, g = view_loss.function(problem.scene, inputs, widths, problem.target_tensors[v], problem.sensors[v],
+                                     dr.opaque(mi.UInt32, step_seeds(seed, step, v)), weight)
+        total += loss
+        grads = g if grads is None else {key: grads[key] + g[key] for key in g}
+        for key in inputs:  # the next view starts from no gradient (its own is added above)
+            dr.clear_grad(inputs[key])
+    for key, g in (grads or {}).items():
+        dr.set_grad(inputs[key], g)
     return total
 
 
-__all__ = ["step_seeds", "step_views", "render_loss"]
+__all__ = ["step_seeds", "step_views", "render_loss", "ViewLoss"]
