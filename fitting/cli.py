@@ -136,18 +136,13 @@ def _render_command(args) -> int:
 
 
 def _model_scene(args) -> dict:
-    from scenes import load_gltf
-    from scenes.presets.common import environment, parse_size
+    from scenes.environments import model_in_skybox
+    from scenes.presets.common import parse_size
 
     if args.skybox is not None and args.env is not None:
         raise UserError("give --skybox or --env, not both")
     size = parse_size(args.size) if args.size else (512, 512)
-    # The model's own environment (a white sky when it has no light) gives way to the skybox,
-    # the procedural sky by default, so that reflections show something.
-    scene = load_gltf(args.model, resolution=size, spp=args.spp or 64, environment=None)
-    sky = args.skybox or args.env
-    scene["environment"] = environment(str(sky) if sky is not None else None)
-    return scene
+    return model_in_skybox(args.model, args.skybox or args.env, size=size, spp=args.spp or 64)
 
 
 def _presets_command(args) -> int:

@@ -92,12 +92,9 @@ def _gltf_gallery(quick: bool):
 
 
 def _gltf_scene(model: str, skybox, size, spp) -> dict:
-    from scenes import load_gltf
-    from scenes.presets.common import environment
+    from scenes.environments import model_in_skybox
 
-    scene = load_gltf(model, normalize=True, auto_camera=True, resolution=size, spp=spp, environment=None)
-    scene["environment"] = environment(skybox)
-    return scene
+    return model_in_skybox(model, skybox, size=size, spp=spp, normalize=True, auto_camera=True)
 
 
 def run_demo(out_dir, quick: bool = False, fit: bool = True) -> Path:

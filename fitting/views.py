@@ -34,40 +34,23 @@ from .config import ConfigError
 
 # ---------------------------------------------------------------- environment
 def procedural_environment(width: int = 256) -> np.ndarray:
-    """A linear equirectangular sky (H = W/2): blue gradient, bright ground bounce, two sun-like lobes.
+    """The structured sky of ``environment = "sky"``; it lives in ``scenes.procedural``."""
+    from scenes.procedural import procedural_environment as sky
 
-    Structured light on purpose: under a uniform environment a rough and a
-    smooth surface look alike, so roughness cannot be recovered.
-    """
-    h = width // 2
-    v = (np.arange(h) + 0.5) / h
-    u = (np.arange(width) + 0.5) / width
-    theta = v[:, None] * np.pi  # 0 at +Y (Mitsuba's envmap: v=0 is up)
-    phi = u[None, :] * 2 * np.pi
-    d = np.stack([np.sin(theta) * np.cos(phi), np.cos(theta) + 0 * phi, np.sin(theta) * np.sin(phi)], -1)
-    up = np.clip(d[..., 1], -1, 1)
-    sky = np.where(up[..., None] > 0, (1 - up[..., None]) * np.array([0.9, 0.9, 1.0]) + up[..., None] * np.array(
-        [0.25, 0.4, 0.9]), np.array([0.35, 0.3, 0.25]) * (1 + up[..., None]) + 0.05)
-    for direction, power, size in (((0.5, 0.6, 0.62), 6.0, 0.15), ((-0.7, 0.3, -0.6), 2.0, 0.3)):
-        s = np.asarray(direction) / np.linalg.norm(direction)
-        cosang = np.clip(d @ s, -1, 1)
-        sky = sky + power * np.exp((cosang - 1) / (size * size))[..., None]
-    # Stripes along the horizon: texture that rough and smooth reflections tell apart.
-    sky = sky + 0.5 * (np.sin(phi * 12) > 0)[..., None] * np.exp(-(up / 0.15) ** 2)[..., None]
-    return sky.astype(np.float32)
+    return sky(width)
 
 
 def environment_dict(value, config) -> dict:
-    """An emitter dict for ``scene.environment``: ``"sky"``, an image file, or a cube-map folder."""
-    scale = float(config.scene.environment_scale)
-    if value == "sky":
-        return {"type": "envmap", "bitmap": mi.Bitmap(procedural_environment()), "scale": scale}
-    path = config.resolve_path(value)
-    if path.is_dir():
-        return {"type": "cubemap", "folder": str(path), "scale": scale}
-    if not path.exists():
-        raise ConfigError(f"scene.environment: no such image or folder: {path}", config.source)
-    return {"type": "envmap", "filename": str(path), "scale": scale}
+    """An emitter dict for ``scene.environment``, by ``scenes.environments.environment``'s rules:
+    ``"sky"`` (or another of its sky names), an image file, or a cube-map folder beside the config."""
+    from scenes.environments import SKIES, environment
+    from scenes.errors import AssetError
+
+    source = value if value in SKIES else config.resolve_path(value)
+    try:
+        return environment(source, float(config.scene.environment_scale))
+    except AssetError as error:
+        raise ConfigError(f"scene.environment: {error}", config.source) from None
 
 
 def _resolve_options(config, options: dict) -> dict:

@@ -17,11 +17,11 @@ The perturbation is the course's, done right (slides of TP8)::
     n_tangent = normalize(cross((1, 0, du), (0, 1, dv))) = normalize((-du, -dv, 1))
 
 with h read from the ``height`` texture one texel either side of the shading point (texel size
-from ``height.resolution()``, bilinear between texel centres). ``n_tangent`` is mapped to world
-space through the tangent frame T = dp_du (made orthogonal to the normal, unit length),
-B = the unit vector of N x T that points towards +v, N = the shading normal; on meshes that
-carry ``vertex_tangent``/``vertex_bitangent_sign`` (glTF), T is the vertex tangent and B the
-opposite of the glTF bitangent (which points to -v), smooth across triangles. This is the normal
+from ``height.resolution()``, bilinear between texel centres). ``n_tangent`` is in the frame
+(T, +v, N) and is mapped to world space through ``frames.tangent_frame``, the frame
+``normal_map`` uses too: T = dp_du (made orthogonal to the normal, unit length) or, on meshes
+that carry ``vertex_tangent``/``vertex_bitangent_sign`` (glTF), the vertex tangent, smooth across
+triangles; B = the glTF bitangent, which points to -v, so n = -du T + dv B + N. This is the normal
 of the displaced surface p + scale * h * N when one texel measures one unit of length along T
 and B: **``scale`` is the height, in texel widths, of a unit step of h**. A smooth height field
 H(u, v) therefore gives the slope ``scale * dH/du / width``: the same ``scale`` gives half the
@@ -45,8 +45,7 @@ import mitsuba as mi
 import drjit as dr
 
 from .fittable import Fittable
-from .frames import (PerturbedBSDF, check_keys, nested_bsdf, texture_channels, uv_tangent_frame,
-                     vertex_tangent_frame)
+from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, texture_channels
 
 
 class Bump(PerturbedBSDF):
@@ -103,15 +102,10 @@ class Bump(PerturbedBSDF):
         # Central differences, one texel either side (the course's formula, halved by the 2 texels).
         du = 0.5 * self.scale * (self._height_at(si, tu, 0.0, active) - self._height_at(si, -tu, 0.0, active))
         dv = 0.5 * self.scale * (self._height_at(si, 0.0, tv, active) - self._height_at(si, 0.0, -tv, active))
-        # Tangent frame: T along +u, B = sign * N x T along +v, N = (0, 0, 1) locally. Meshes with
-        # glTF tangents give a frame that is smooth across triangles; their bitangent points to -v.
-        t_uv, sign_uv = uv_tangent_frame(si)
-        t_vx, sign_vx, has = vertex_tangent_frame(si, active)
-        t = dr.select(has, t_vx, t_uv)
-        sign_v = dr.select(has, -sign_vx, sign_uv)
-        b = sign_v * dr.cross(mi.Vector3f(0, 0, 1), t)
-        # cross((1, 0, du), (0, 1, dv)) = (-du, -dv, 1), mapped through (T, B, N).
-        n = -du * t - dv * b + mi.Vector3f(0, 0, 1)
+        # Tangent frame (shared with normal_map): T along +u, B up the image (-v), N = (0, 0, 1).
+        t, b = tangent_frame(si, active)
+        # cross((1, 0, du), (0, 1, dv)) = (-du, -dv, 1) in (T, +v, N); +v is -B.
+        n = -du * t + dv * b + mi.Vector3f(0, 0, 1)
         return dr.normalize(n), t
 
     def to_string(self):

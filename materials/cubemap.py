@@ -56,63 +56,21 @@ as Mitsuba's ``envmap`` is up to sin(theta) inside its texels.
 """
 from __future__ import annotations
 
-import re
-from pathlib import Path
-
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .cubefaces import (FACE_ALIASES, FACE_NAMES, FACES, IMAGE_SUFFIXES, LATERAL,  # noqa: F401  (re-exported)
+                        find_folder_faces, load_faces, np_direction_to_face, np_face_to_direction)
 from .fittable import Fittable
 
-#: Face keys in OpenGL order (GL_TEXTURE_CUBE_MAP_POSITIVE_X + i).
-FACES = ("px", "nx", "py", "ny", "pz", "nz")
-#: Human description of each face, used in messages.
-FACE_NAMES = {"px": "+X, right", "nx": "-X, left", "py": "+Y, top", "ny": "-Y, bottom",
-              "pz": "+Z, front", "nz": "-Z, back"}
-#: File-name stems (or stem tokens) recognised in ``folder``, per face.
-FACE_ALIASES = {
-    "px": ("px", "posx", "right", "rt"),
-    "nx": ("nx", "negx", "left", "lf"),
-    "py": ("py", "posy", "top", "up", "roof"),
-    "ny": ("ny", "negy", "bottom", "dn", "down", "ground"),
-    "pz": ("pz", "posz", "front", "ft"),
-    "nz": ("nz", "negz", "back", "bk"),
-}
-LATERAL = ("px", "nx", "pz", "nz")
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr")
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float64)  # Rec. 709 / sRGB primaries
 
 
 # ---------------------------------------------------------------------------------------------
-# The GL cube-map table, in numpy (load time: halo, distribution) and in Dr.Jit (render time).
+# The GL cube-map table in Dr.Jit (render time); its numpy twin (load time: halo, distribution)
+# is ``cubefaces.np_direction_to_face``, and the tests check the two against each other.
 # ---------------------------------------------------------------------------------------------
-
-def np_direction_to_face(d):
-    """World directions (..., 3) -> (face index 0..5, s, t) by the GL table; s, t in [0, 1]."""
-    d = np.asarray(d, dtype=np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
-    is_x = (ax >= ay) & (ax >= az)
-    is_y = ~is_x & (ay >= az)
-    face = np.where(is_x, np.where(x > 0, 0, 1), np.where(is_y, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)))
-    ma = np.where(is_x, ax, np.where(is_y, ay, az))
-    sc = np.choose(face, [-z, z, x, x, x, -x])
-    tc = np.choose(face, [-y, -y, z, -z, -y, -y])
-    ma = np.maximum(ma, 1e-30)
-    return face, 0.5 * (sc / ma + 1.0), 0.5 * (tc / ma + 1.0)
-
-
-def np_face_to_direction(face, a, b):
-    """Inverse of the table: face coordinates a = 2s - 1, b = 2t - 1 -> unnormalised direction."""
-    face = np.asarray(face)
-    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
-    one = np.ones_like(a)
-    x = np.choose(face, [one, -one, a, a, a, -a])
-    y = np.choose(face, [-b, -b, one, -one, -b, -b])
-    z = np.choose(face, [-a, a, b, -b, one, -one])
-    return np.stack([x, y, z], axis=-1)
-
 
 def dr_direction_to_face(d):
     """Dr.Jit version of ``np_direction_to_face``; also returns the face coordinates a, b."""
@@ -165,120 +123,6 @@ def _halo_index(n):
         j = np.clip(np.floor(t * n).astype(np.int64), 0, n - 1)
         index[face, rj, ri] = (g * n + j) * n + i
     return index.astype(np.uint32)
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading faces
-# ---------------------------------------------------------------------------------------------
-
-def _face_label(key):
-    return f"face {key} ({FACE_NAMES[key]})"
-
-
-def _read_face(value, key, base=None):
-    """One face -> (float32 (H, W, 3) linear, label for messages)."""
-    from scenes.errors import AssetError
-    from scenes.images import read_image
-
-    if isinstance(value, (str, Path)):
-        path = Path(value)
-        if base is not None and not path.is_absolute():
-            path = Path(base) / path
-        if not path.exists():
-            raise AssetError(path, f"cube-map {_face_label(key)}: no such image file")
-        array = read_image(path, "linear" if path.suffix.lower() == ".exr" else "srgb")
-        label = str(path)
-    elif isinstance(value, mi.Bitmap):
-        # Bitmaps flagged sRGB are linearised by the conversion; float bitmaps stay as they are.
-        array = np.array(value.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, False))
-        label = f"<in-memory {_face_label(key)}>"
-    elif isinstance(value, (mi.TensorXf, np.ndarray)):
-        array = np.array(value, dtype=np.float32)
-        label = f"<in-memory {_face_label(key)}>"
-    else:
-        raise AssetError(None, f"cube-map {_face_label(key)} must be a file name, mi.Bitmap or mi.TensorXf, "
-                               f"got {type(value).__name__}")
-    if array.ndim == 2:
-        array = array[..., None]
-    if array.ndim != 3 or array.shape[2] not in (1, 2, 3, 4):
-        raise AssetError(label, f"cube-map {_face_label(key)} must be an (H, W, C) image, got shape {array.shape}")
-    array = array[..., :1].repeat(3, axis=2) if array.shape[2] < 3 else array[..., :3]
-    if not np.all(np.isfinite(array)):
-        raise AssetError(label, f"cube-map {_face_label(key)} holds NaN or infinite values")
-    return np.ascontiguousarray(array, dtype=np.float32), label
-
-
-def find_folder_faces(folder):
-    """Map face keys (and ``sides``) to the image files of ``folder`` by their names.
-
-    A file matches a face when its stem, or one of the stem's ``_``/``-``/``.``-separated
-    tokens, is one of ``FACE_ALIASES`` (``sides`` for the lateral faces). When several
-    files match one face (``sorbin_up`` and ``sorbin_up_no_flip``), the shortest stem wins.
-    """
-    from scenes.errors import AssetError
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise AssetError(folder, "cube-map folder does not exist" if not folder.exists() else "not a folder")
-    found = {}
-    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                   key=lambda p: (len(p.stem), p.name))
-    for path in files:
-        stem = path.stem.lower()
-        tokens = set(re.split(r"[_\-. ]+", stem)) | {stem}
-        for key, aliases in list(FACE_ALIASES.items()) + [("sides", ("sides", "side"))]:
-            if key not in found and tokens & set(aliases):
-                found[key] = path
-    return found
-
-
-def load_faces(props_get, has):
-    """Gather the six faces from the plugin's properties -> ((6, N, N, 3) float32, labels)."""
-    from scenes.errors import AssetError
-
-    folder = props_get("folder") if has("folder") else None
-    sources, labels = {}, {}
-    if folder is not None:
-        sources.update(find_folder_faces(folder))
-    if has("sides"):
-        sources["sides"] = props_get("sides")
-    for key in FACES:
-        if has(key):
-            sources[key] = props_get(key)
-    if "sides" in sources:
-        for key in LATERAL:
-            sources.setdefault(key, sources["sides"])
-    missing = [k for k in FACES if k not in sources]
-    if missing:
-        where = folder if folder is not None else None
-        names = "; ".join(f"{_face_label(k)}" + (f" (no file named {', '.join(FACE_ALIASES[k])} with "
-                          f"{'/'.join(IMAGE_SUFFIXES)})" if folder is not None else "") for k in missing)
-        hint = "" if folder is not None else " (give px, nx, py, ny, pz, nz, or folder, or sides for the lateral faces)"
-        raise AssetError(where, f"cube map is missing {names}{hint}")
-    stack, first = None, None
-    cache = {}
-    for index, key in enumerate(FACES):
-        value = sources[key]
-        ident = id(value) if not isinstance(value, (str, Path)) else str(value)
-        if ident not in cache:
-            cache[ident] = _read_face(value, key)
-        array, label = cache[ident]
-        h, w = array.shape[:2]
-        if h != w:
-            raise AssetError(label, f"cube-map {_face_label(key)} is {w}x{h} pixels; faces must be square")
-        if first is None:
-            first = (key, w, label)
-        elif w != first[1]:
-            raise AssetError(label, f"cube-map {_face_label(key)} is {w}x{w} pixels but {first[0]} "
-                                    f"({first[2]}) is {first[1]}x{first[1]}; all six faces must have one size")
-        if stack is None:  # filled face by face: never the six faces twice in memory
-            stack = np.empty((len(FACES), w, w, 3), np.float32)
-        stack[index] = array
-        labels[key] = label
-        if not any(sources[k] is value or (isinstance(value, (str, Path)) and str(sources[k]) == str(value))
-                   for k in FACES[index + 1:]):
-            cache.pop(ident, None)  # no later face reuses it
-    return stack, labels
 
 
 def cubemap_dict(scale=1.0, bsphere_radius=None, **faces):

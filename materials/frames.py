@@ -3,7 +3,8 @@
 Both plugins do the same three things, which live here:
 
 1. build the surface's *tangent frame* (T, B, N) from ``si.dp_du``/``si.dp_dv``, or from the
-   mesh attributes ``vertex_tangent``/``vertex_bitangent_sign`` (glTF TANGENT.xyz / .w);
+   mesh attributes ``vertex_tangent``/``vertex_bitangent_sign`` (glTF TANGENT.xyz / .w), with one
+   sign convention for both plugins (``tangent_frame``: B is glTF's bitangent, up the image);
 2. turn a tangent-space normal into a perturbed shading frame;
 3. delegate ``sample``/``eval``/``pdf``/``eval_pdf`` to the nested BSDF inside that frame, with
    the light-leak guards that a perturbed normal needs.
@@ -100,6 +101,24 @@ def vertex_tangent_frame(si, active):
     w = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, has_sign)
     sign = dr.select(has_sign & (w < 0), -1.0, 1.0)
     return t, mi.Float(sign), has
+
+
+def tangent_frame(si, active):
+    """(T, B) of the tangent frame, in local coordinates: the one convention of ``bump`` and ``normal_map``.
+
+    T follows +u: the mesh's ``vertex_tangent`` where the shape carries one, else dp_du. B is
+    the glTF 2.0 / MikkTSpace bitangent, B = w * N x T, which points *up the image* (towards
+    decreasing v, as uv (0, 0) is the image's top-left in glTF and Mitsuba): w is TANGENT.w
+    (``vertex_bitangent_sign``) on meshes with tangents, and on the uv frame the sign that makes
+    B point to -v, so that a mirrored uv map (dp_dv along -N x T) mirrors B with it. A normal map's
+    +Y is along B; a height rising towards +v tilts the normal along +B (``bump``).
+    """
+    t_uv, sign_v = uv_tangent_frame(si)
+    t_vertex, sign_vertex, has = vertex_tangent_frame(si, active)
+    t = dr.select(has, t_vertex, t_uv)
+    # uv frame: sign_v * N x T points to +v, so -sign_v points up the image, as glTF's w does.
+    w = dr.select(has, sign_vertex, -sign_v)
+    return t, w * dr.cross(mi.Vector3f(0, 0, 1), t)
 
 
 def frame_from_normal(n, t) -> mi.Frame3f:

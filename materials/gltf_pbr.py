@@ -101,6 +101,7 @@ from . import terms
 from .fittable import Fittable
 from .parameters import check_range, read_texture
 from .terms import mean3
+from .two_lobe import TwoLobeBSDF
 
 _OCCLUSION_MODES = ("off", "all")
 _LAYERINGS = ("spec", "energy_conserving")
@@ -108,7 +109,7 @@ _LAYERINGS = ("spec", "energy_conserving")
 
 # ----------------------------------------------------------------------------- the BSDF
 
-class GltfPbrBSDF(mi.BSDF):
+class GltfPbrBSDF(TwoLobeBSDF):
     """glTF 2.0 metallic-roughness BRDF; see the module docstring."""
 
     #: What a fitter may change (materials/fittable.py). Roughness only reshapes reflections, a
@@ -141,11 +142,10 @@ class GltfPbrBSDF(mi.BSDF):
         self._albedo = terms.dielectric_specular_albedo() if self.layering == "energy_conserving" else None
         sides = mi.BSDFFlags.FrontSide | (mi.BSDFFlags.BackSide if self.double_sided else 0)
         # Component 0: the GGX specular lobe; component 1: the Lambertian (diffuse) lobe.
-        self.m_components = [mi.BSDFFlags.GlossyReflection | sides, mi.BSDFFlags.DiffuseReflection | sides]
-        self.m_flags = self.m_components[0] | self.m_components[1]
+        self.init_lobes(sides)
 
     # -- material: texture lookups and remapping (kept apart from the lobe maths) -------------
-    def _material(self, si, active):
+    def material(self, si, active):
         base = dr.clip(self.base_color.eval(si, active), 0.0, 1.0)
         metallic = self.metallic.eval_1(si, active)
         rough = self.roughness.eval_1(si, active)
@@ -164,24 +164,26 @@ class GltfPbrBSDF(mi.BSDF):
             ao = None
         return base, metallic, alpha, ao
 
-    def _to_front(self, si, wo=None):
-        """Local wi (and wo) mirrored to the front side for a double-sided material; the sign used."""
+    def front_wi(self, si):
+        """Local wi mirrored to the front side for a double-sided material, and the sign used."""
         wi = mi.Vector3f(si.wi)
         if not self.double_sided:
-            return wi, wo, mi.Float(1.0)
+            return wi, mi.Float(1.0)
         sign = dr.select(wi.z < 0, -1.0, 1.0)
-        wi = mi.Vector3f(wi.x, wi.y, wi.z * sign)
-        if wo is not None:
-            wo = mi.Vector3f(wo.x, wo.y, wo.z * sign)
-        return wi, wo, sign
+        return mi.Vector3f(wi.x, wi.y, wi.z * sign), sign
+
+    def _to_front(self, si, wo):
+        """Local wi and wo mirrored to the front side (``front_wi``'s sign applied to both)."""
+        wi, sign = self.front_wi(si)
+        return wi, mi.Vector3f(wo.x, wo.y, wo.z * sign)
 
     def _albedo_in(self, cos_i, alpha):
         """E_s(n.v) of the dielectric specular lobe (energy-conserving layering), else None."""
         return None if self._albedo is None else self._albedo(cos_i, alpha)
 
     @staticmethod
-    def _spec_probability(cos_i, base, metallic, has_spec, has_diff, e_spec=None):
-        """Chance of sampling the GGX lobe: its expected reflectance over the total (see docstring).
+    def _glossy_share(cos_i, base, metallic, e_spec=None):
+        """The GGX lobe's expected reflectance over the total (see the module docstring).
 
         ``e_spec``: the dielectric specular albedo E_s(n.v) (energy-conserving layering), which
         then stands for F(0.04, n.v) in both lobes' weights.
@@ -189,20 +191,29 @@ class GltfPbrBSDF(mi.BSDF):
         f_dielectric = terms.schlick_f(terms.DIELECTRIC_F0, cos_i) if e_spec is None else e_spec
         spec = (1.0 - metallic) * f_dielectric + metallic * mean3(terms.schlick_f(base, cos_i))
         diff = (1.0 - metallic) * (1.0 - f_dielectric) * mean3(base)
-        p = dr.select(spec + diff > 0, spec / dr.maximum(spec + diff, 1e-12), 1.0)
-        if not has_spec:
-            return mi.Float(0.0)
-        if not has_diff:
-            return mi.Float(1.0)
-        return p
+        return dr.select(spec + diff > 0, spec / dr.maximum(spec + diff, 1e-12), 1.0)
+
+    # -- the two lobes (materials/two_lobe.py holds the sampling skeleton) --------------------
+    def glossy_share(self, wi, material):
+        base, metallic, alpha, _ = material
+        return self._glossy_share(wi.z, dr.detach(base), dr.detach(metallic),
+                                  self._albedo_in(wi.z, dr.detach(alpha)))
+
+    def sample_glossy(self, wi, material, sample2):
+        """Reflect wi about a visible GGX normal (Heitz 2018)."""
+        wm = terms.sample_ggx_vndf(wi, dr.detach(material[2]), sample2)
+        return terms.reflect(wi, wm)
+
+    def lobe_eval_pdf(self, ctx, wi, wo, material, active):
+        base, metallic, alpha, ao = material
+        return self._eval_pdf(ctx, wi, wo, base, metallic, alpha, ao, active)
 
     def _eval_pdf(self, ctx, wi, wo, base, metallic, alpha, ao, active, want_pdf=True):
         """f cos(theta_o) and the sampling density at (wi, wo), both in the local front frame.
 
         ``want_pdf=False`` skips the density (``eval`` alone: less to trace and differentiate).
         """
-        has_spec = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
-        has_diff = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
+        has_spec, has_diff = self.enabled_lobes(ctx)
         cos_i, cos_o = wi.z, wo.z
         active = active & (cos_i > 0) & (cos_o > 0)
         # Half vector and the angles appendix B uses.
@@ -234,61 +245,31 @@ class GltfPbrBSDF(mi.BSDF):
         # carries no gradient: sampling is detached, and an MIS weight's derivative is not needed
         # for an unbiased gradient (the weights sum to one whatever the parameters).
         alpha_d = dr.detach(alpha)
-        p_spec = self._spec_probability(cos_i, dr.detach(base), dr.detach(metallic), has_spec, has_diff,
-                                        None if e_i is None else dr.detach(e_i))
+        p_spec = self.glossy_probability(self._glossy_share(cos_i, dr.detach(base), dr.detach(metallic),
+                                                            None if e_i is None else dr.detach(e_i)),
+                                         has_spec, has_diff)
         d_d = terms.ggx_d(h.z, alpha_d, h.x * h.x + h.y * h.y)
         pdf_spec = terms.smith_g1(cos_i, alpha_d) * d_d / (4.0 * dr.maximum(cos_i, 1e-12))
         pdf_spec = dr.select(v_dot_h > 0, pdf_spec, 0.0)
         pdf = p_spec * pdf_spec + (1.0 - p_spec) * cos_o * terms.INV_PI
         return value, dr.select(active, pdf, 0.0)
 
-    # -- the BSDF interface -------------------------------------------------------------------
+    # -- the BSDF interface (``sample`` is TwoLobeBSDF's) -------------------------------------
     def eval_pdf(self, ctx, si, wo, active=True):
-        wi, wo, _ = self._to_front(si, wo)
-        base, metallic, alpha, ao = self._material(si, active)
+        wi, wo = self._to_front(si, wo)
+        base, metallic, alpha, ao = self.material(si, active)
         return self._eval_pdf(ctx, wi, wo, base, metallic, alpha, ao, active)
 
     def eval(self, ctx, si, wo, active=True):
-        wi, wo, _ = self._to_front(si, wo)
-        base, metallic, alpha, ao = self._material(si, active)
+        wi, wo = self._to_front(si, wo)
+        base, metallic, alpha, ao = self.material(si, active)
         return self._eval_pdf(ctx, wi, wo, base, metallic, alpha, ao, active, want_pdf=False)[0]
 
     def pdf(self, ctx, si, wo, active=True):
         return self.eval_pdf(ctx, si, wo, active)[1]
 
-    def sample(self, ctx, si, sample1, sample2, active=True):
-        has_spec = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
-        has_diff = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
-        wi, _, sign = self._to_front(si)
-        base, metallic, alpha, ao = self._material(si, active)
-        active = mi.Bool(active) & (wi.z > 0)
-        bs = dr.zeros(mi.BSDFSample3f)
-        if not (has_spec or has_diff):
-            return bs, mi.Color3f(0.0)
-        # Choose a lobe; the sampled direction carries no gradient (the weight's pdf is detached).
-        p_spec = self._spec_probability(wi.z, dr.detach(base), dr.detach(metallic), has_spec, has_diff,
-                                        self._albedo_in(wi.z, dr.detach(alpha)))
-        pick_spec = sample1 < p_spec
-        # Specular: reflect wi about a visible GGX normal (Heitz 2018).
-        wm = terms.sample_ggx_vndf(wi, dr.detach(alpha), sample2)
-        wo_spec = terms.reflect(wi, wm)
-        # Diffuse: cosine-weighted hemisphere.
-        wo_diff = mi.warp.square_to_cosine_hemisphere(sample2)
-        wo = dr.detach(dr.select(pick_spec, wo_spec, wo_diff))
-        value, pdf = self._eval_pdf(ctx, wi, wo, base, metallic, alpha, ao, active)
-        pdf = dr.detach(pdf)
-        active &= (wo.z > 0) & (pdf > 0)
-        bs.wo = mi.Vector3f(wo.x, wo.y, wo.z * sign)
-        bs.pdf = dr.select(active, pdf, 0.0)
-        bs.eta = 1.0
-        bs.sampled_type = dr.select(pick_spec, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
-                                    mi.UInt32(+mi.BSDFFlags.DiffuseReflection))
-        bs.sampled_component = dr.select(pick_spec, mi.UInt32(0), mi.UInt32(1))
-        weight = dr.select(active, value / dr.maximum(pdf, 1e-20), 0.0)
-        return bs, weight
-
     def eval_diffuse_reflectance(self, si, active=True):
-        base, metallic, _, _ = self._material(si, active)
+        base, metallic, _, _ = self.material(si, active)
         return base * (1.0 - metallic)
 
     def traverse(self, callback):

@@ -10,7 +10,7 @@ normals  texture (RGB)   linear RGB = 0.5 * m + 0.5, m the unit normal in tangen
 flip_y   bool            negate m.y, for DirectX-style maps (+Y = down) (``False``)    no
 =======  ==============  ============================================================  ===============
 
-The tangent frame (T, B, N), N the shading normal:
+The tangent frame (T, B, N), N the shading normal (``frames.tangent_frame``, shared with ``bump``):
 
 - meshes carrying ``vertex_tangent`` (glTF TANGENT.xyz) use it, B = ``vertex_bitangent_sign``
   (TANGENT.w) * cross(N, T), as glTF 2.0 specifies (MikkTSpace);
@@ -38,8 +38,7 @@ import mitsuba as mi
 import drjit as dr
 
 from .fittable import Fittable
-from .frames import (PerturbedBSDF, check_keys, nested_bsdf, texture_channels, uv_tangent_frame,
-                     vertex_tangent_frame)
+from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, texture_channels
 
 
 class NormalMap(PerturbedBSDF):
@@ -72,14 +71,10 @@ class NormalMap(PerturbedBSDF):
         m = mi.Vector3f(2 * rgb.x - 1, 2 * rgb.y - 1, 2 * rgb.z - 1)
         if self.flip_y:  # DirectX maps store +Y pointing down the image
             m.y = -m.y
-        # Tangent frame from the mesh's tangents where present, else from the uv frame.
+        # Tangent frame (shared with bump): the mesh's tangents where present, else the uv frame;
+        # B is glTF's bitangent, up the image, where the map's +Y points.
         n_axis = mi.Vector3f(0, 0, 1)
-        t_uv, sign_v = uv_tangent_frame(si)
-        t_vx, sign_vx, has = vertex_tangent_frame(si, active)
-        t = dr.select(has, t_vx, t_uv)
-        # glTF: B = w * N x T; uv frame: B points to -v (image up), the opposite of +v's side.
-        sign = dr.select(has, sign_vx, -sign_v)
-        b = sign * dr.cross(n_axis, t)
+        t, b = tangent_frame(si, active)
         n = m.x * t + m.y * b + m.z * n_axis
         # A black or invalid texel (m = 0) leaves the normal unperturbed instead of a NaN.
         n = dr.select(dr.squared_norm(n) > 1e-12, n, n_axis)

@@ -55,6 +55,7 @@ from . import terms
 from .fittable import Fittable
 from .parameters import read_texture
 from .terms import mean3
+from .two_lobe import TwoLobeBSDF
 
 #: The course's zinc F0 (linear RGB).
 ZINC = (0.664, 0.824, 0.850)
@@ -62,7 +63,7 @@ ZINC = (0.664, 0.824, 0.850)
 SHININESS_MAX = 1e5
 
 
-class PhongBSDF(mi.BSDF):
+class PhongBSDF(TwoLobeBSDF):
     """The course's Phong family; see the module docstring."""
 
     #: What a fitter may change (materials/fittable.py). The exponent, like a roughness, only reshapes
@@ -81,12 +82,10 @@ class PhongBSDF(mi.BSDF):
         self.metal_color = read_texture(props, name, "metal_color", ZINC, 0.0, 1.0, channels=3)
         self.occlusion = read_texture(props, name, "occlusion", 1.0, 0.0, 1.0, channels=1)
         # Component 0: the Phong lobe; component 1: the Lambertian (diffuse) lobe.
-        self.m_components = [mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide,
-                             mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide]
-        self.m_flags = self.m_components[0] | self.m_components[1]
+        self.init_lobes(mi.BSDFFlags.FrontSide)
 
     # -- material: texture lookups, clamped to the ranges the constructor checks --------------
-    def _material(self, si, active):
+    def material(self, si, active):
         kd = dr.clip(self.diffuse.eval(si, active), 0.0, 1.0)
         ks = dr.clip(self.specular.eval(si, active), 0.0, 1.0)
         n = dr.clip(self.shininess.eval_1(si, active), 0.0, SHININESS_MAX)
@@ -95,21 +94,22 @@ class PhongBSDF(mi.BSDF):
         ao = dr.clip(self.occlusion.eval_1(si, active), 0.0, 1.0)
         return kd, ks, n, m, mc, ao
 
-    @staticmethod
-    def _spec_probability(kd, ks, m, mc, has_spec, has_diff):
-        """Chance of sampling the Phong lobe: its share of the reflectance (see docstring)."""
-        if not has_spec:
-            return mi.Float(0.0)
-        if not has_diff:
-            return mi.Float(1.0)
+    # -- the two lobes (materials/two_lobe.py holds the sampling skeleton) --------------------
+    def glossy_share(self, wi, material):
+        """The Phong lobe's share of the reflectance S / (S + Dd) (see the module docstring)."""
+        kd, ks, _, m, mc, _ = (dr.detach(x) for x in material)
         spec = (1.0 - m) * mean3(ks) + m * mean3(mc)
         diff = (1.0 - m) * mean3((1.0 - ks) * kd)
         return dr.select(spec + diff > 0, spec / dr.maximum(spec + diff, 1e-12), 1.0)
 
-    def _eval_pdf(self, ctx, wi, wo, mat, active):
-        kd, ks, n, m, mc, ao = mat
-        has_spec = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
-        has_diff = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
+    def sample_glossy(self, wi, material, sample2):
+        """cos^n around the mirror direction of wi, by inverting its CDF."""
+        mirror = mi.Vector3f(-wi.x, -wi.y, wi.z)
+        return terms.sample_phong_lobe(mirror, dr.detach(material[2]), sample2)
+
+    def lobe_eval_pdf(self, ctx, wi, wo, material, active):
+        kd, ks, n, m, mc, ao = material
+        has_spec, has_diff = self.enabled_lobes(ctx)
         cos_i, cos_o = wi.z, wo.z
         active = active & (cos_i > 0) & (cos_o > 0)
         # Angle between wo and the mirror direction r = (-wi.x, -wi.y, wi.z): symmetric in wi, wo.
@@ -121,14 +121,13 @@ class PhongBSDF(mi.BSDF):
         if has_spec:
             value += ((1.0 - m) * ks + m * mc) * lobe
         value *= ao * cos_o
-        p_spec = self._spec_probability(dr.detach(kd), dr.detach(ks), dr.detach(m), dr.detach(mc),
-                                        has_spec, has_diff)
+        p_spec = self.glossy_probability(self.glossy_share(wi, material), has_spec, has_diff)
         pdf = p_spec * terms.phong_lobe_pdf(cos_alpha, dr.detach(n)) + (1.0 - p_spec) * cos_o * terms.INV_PI
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
-    # -- the BSDF interface -------------------------------------------------------------------
+    # -- the BSDF interface (``sample`` is TwoLobeBSDF's) -------------------------------------
     def eval_pdf(self, ctx, si, wo, active=True):
-        return self._eval_pdf(ctx, si.wi, wo, self._material(si, active), active)
+        return self.lobe_eval_pdf(ctx, si.wi, wo, self.material(si, active), active)
 
     def eval(self, ctx, si, wo, active=True):
         return self.eval_pdf(ctx, si, wo, active)[0]
@@ -136,38 +135,8 @@ class PhongBSDF(mi.BSDF):
     def pdf(self, ctx, si, wo, active=True):
         return self.eval_pdf(ctx, si, wo, active)[1]
 
-    def sample(self, ctx, si, sample1, sample2, active=True):
-        has_spec = ctx.is_enabled(mi.BSDFFlags.GlossyReflection, 0)
-        has_diff = ctx.is_enabled(mi.BSDFFlags.DiffuseReflection, 1)
-        bs = dr.zeros(mi.BSDFSample3f)
-        if not (has_spec or has_diff):
-            return bs, mi.Color3f(0.0)
-        wi = si.wi
-        mat = self._material(si, active)
-        kd, ks, n, m, mc, _ = mat
-        active = mi.Bool(active) & (wi.z > 0)
-        # Choose a lobe; the direction carries no gradient (the weight's pdf is detached).
-        p_spec = self._spec_probability(dr.detach(kd), dr.detach(ks), dr.detach(m), dr.detach(mc),
-                                        has_spec, has_diff)
-        pick_spec = sample1 < p_spec
-        # Phong lobe: cos^n around the mirror direction; diffuse: cosine-weighted hemisphere.
-        mirror = mi.Vector3f(-wi.x, -wi.y, wi.z)
-        wo_spec = terms.sample_phong_lobe(mirror, dr.detach(n), sample2)
-        wo_diff = mi.warp.square_to_cosine_hemisphere(sample2)
-        wo = dr.detach(dr.select(pick_spec, wo_spec, wo_diff))
-        value, pdf = self._eval_pdf(ctx, wi, wo, mat, active)
-        pdf = dr.detach(pdf)
-        active &= (wo.z > 0) & (pdf > 0)
-        bs.wo = wo
-        bs.pdf = dr.select(active, pdf, 0.0)
-        bs.eta = 1.0
-        bs.sampled_type = dr.select(pick_spec, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
-                                    mi.UInt32(+mi.BSDFFlags.DiffuseReflection))
-        bs.sampled_component = dr.select(pick_spec, mi.UInt32(0), mi.UInt32(1))
-        return bs, dr.select(active, value / dr.maximum(pdf, 1e-20), 0.0)
-
     def eval_diffuse_reflectance(self, si, active=True):
-        kd, ks, _, m, _, ao = self._material(si, active)
+        kd, ks, _, m, _, ao = self.material(si, active)
         return (1.0 - m) * (1.0 - ks) * kd * ao
 
     def traverse(self, callback):

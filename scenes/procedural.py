@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from materials.cubefaces import FACES, face_directions
+
 
 def _uv_grid(width: int, height: int):
     """Texel-centre coordinates u (right) and v (down), each in (0, 1)."""
@@ -112,25 +114,31 @@ def ambient_occlusion_stripes(size: int = 128) -> np.ndarray:
     return np.clip(1.0 - 0.6 * groove, 0.0, 1.0).astype(np.float32)[..., None]
 
 
-# --- procedural sky cube map (cubemap engineer) -------------------------------------------------
+# --- procedural skies ---------------------------------------------------------------------------
 
-_CUBE_FACES = ("px", "nx", "py", "ny", "pz", "nz")
+def procedural_environment(width: int = 256) -> np.ndarray:
+    """The structured sky ``"sky"``: a linear equirectangular map (H = W/2) for Mitsuba's ``envmap``.
 
-
-def _cube_face_directions(face: int, a, b):
-    """OpenGL cube-map face coordinates (a = 2s - 1 left to right, b = 2t - 1 top to bottom) -> direction.
-
-    The inverse of the GL_TEXTURE_CUBE_MAP table (see materials/cubemap.py, whose lookup the tests
-    check this against): +X (1, -b, -a), -X (-1, -b, a), +Y (a, 1, b), -Y (a, -1, -b), +Z (a, -b, 1),
-    -Z (-a, -b, -1).
+    A blue gradient, a bright ground bounce, two sun-like lobes and stripes along the horizon.
+    Structured light on purpose: under a uniform environment a rough and a smooth surface look
+    alike, so roughness cannot be recovered. Every fit config's ``environment = "sky"`` is this map.
     """
-    one = np.ones_like(a)
-    x, y, z = {
-        0: (one, -b, -a), 1: (-one, -b, a), 2: (a, one, b),
-        3: (a, -one, -b), 4: (a, -b, one), 5: (-a, -b, -one),
-    }[face]
-    d = np.stack([x, y, z], axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+    h = width // 2
+    v = (np.arange(h) + 0.5) / h
+    u = (np.arange(width) + 0.5) / width
+    theta = v[:, None] * np.pi  # 0 at +Y (Mitsuba's envmap: v=0 is up)
+    phi = u[None, :] * 2 * np.pi
+    d = np.stack([np.sin(theta) * np.cos(phi), np.cos(theta) + 0 * phi, np.sin(theta) * np.sin(phi)], -1)
+    up = np.clip(d[..., 1], -1, 1)
+    sky = np.where(up[..., None] > 0, (1 - up[..., None]) * np.array([0.9, 0.9, 1.0]) + up[..., None] * np.array(
+        [0.25, 0.4, 0.9]), np.array([0.35, 0.3, 0.25]) * (1 + up[..., None]) + 0.05)
+    for direction, power, size in (((0.5, 0.6, 0.62), 6.0, 0.15), ((-0.7, 0.3, -0.6), 2.0, 0.3)):
+        s = np.asarray(direction) / np.linalg.norm(direction)
+        cosang = np.clip(d @ s, -1, 1)
+        sky = sky + power * np.exp((cosang - 1) / (size * size))[..., None]
+    # Stripes along the horizon: texture that rough and smooth reflections tell apart.
+    sky = sky + 0.5 * (np.sin(phi * 12) > 0)[..., None] * np.exp(-(up / 0.15) ** 2)[..., None]
+    return sky.astype(np.float32)
 
 
 def sky_radiance(d, sun_direction=(0.5, 0.45, 0.74), sun_radius_deg: float = 2.0, sun_radiance: float = 400.0,
@@ -157,7 +165,7 @@ def sky_radiance(d, sun_direction=(0.5, 0.45, 0.74), sun_radius_deg: float = 2.0
 
 def sky_cube_faces(size: int = 128, sun_direction=(0.5, 0.45, 0.74), sun_radius_deg: float = 2.0,
                    sun_radiance: float = 400.0, supersample: int = 3, **colours) -> dict[str, np.ndarray]:
-    """The procedural sky as the six faces of an OpenGL cube map.
+    """The sunny sky ``"cube_sky"`` as the six faces of an OpenGL cube map (``materials.cubefaces``).
 
     Returns ``{"px", "nx", "py", "ny", "pz", "nz"} -> float32 (size, size, 3)`` linear RGB, row 0 at
     the top of each face as the ``cubemap`` emitter expects (``mi.TensorXf(face)`` for in-memory use).
@@ -171,8 +179,8 @@ def sky_cube_faces(size: int = 128, sun_direction=(0.5, 0.45, 0.74), sun_radius_
     coords = (np.arange(size * ss) + 0.5) / (size * ss) * 2.0 - 1.0
     a, b = np.meshgrid(coords, coords, indexing="xy")  # a: columns (s), b: rows (t)
     faces = {}
-    for index, key in enumerate(_CUBE_FACES):
-        rgb = sky_radiance(_cube_face_directions(index, a, b), sun_direction, sun_radius_deg, sun_radiance,
+    for index, key in enumerate(FACES):
+        rgb = sky_radiance(face_directions(index, a, b), sun_direction, sun_radius_deg, sun_radiance,
                            **colours)
         faces[key] = rgb.reshape(size, ss, size, ss, 3).mean(axis=(1, 3)).astype(np.float32)
     return faces

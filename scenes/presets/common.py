@@ -1,14 +1,10 @@
 """Building blocks shared by the presets: camera, lights, environments, textures."""
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 
-from .. import procedural
-from ..errors import AssetError
-from ..images import as_image, bitmap_texture
+from ..environments import environment  # noqa: F401  (the presets' environments: scenes.environments)
+from ..images import bitmap_texture
 
 #: The course's light: a point light at (-2, 1, -1.5) of colour (1, 1, 1).
 COURSE_LIGHT_POSITION = (-2.0, 1.0, -1.5)
@@ -89,37 +85,6 @@ def rgb_or_texture(value, colorspace: str = "srgb", channels: int = 3) -> dict:
     if isinstance(value, (tuple, list)) and len(value) == 3 and all(isinstance(v, (int, float)) for v in value):
         return {"type": "rgb", "value": list(map(float, value))}
     return bitmap_texture(value, colorspace, channels=channels)
-
-
-_FACE_KEYS = ("px", "nx", "py", "ny", "pz", "nz")
-_EQUIRECT_SUFFIXES = (".jpg", ".jpeg", ".png", ".exr", ".hdr")
-
-
-def environment(skybox=None, scale: float = 1.0, sky_size: int = 128) -> dict:
-    """The scene's environment light, shown as the skybox.
-
-    - ``None`` or ``"sky"``: the procedural sky cube map (``procedural.sky_cube_faces``);
-    - a folder: a six-face cube map (``cubemap``'s ``folder``);
-    - an image whose width is twice its height: an equirectangular ``envmap``;
-    - any other image: that image on all six cube faces (the course's parrot).
-    """
-    import mitsuba as mi
-
-    if skybox is None or (isinstance(skybox, str) and skybox == "sky"):
-        faces = procedural.sky_cube_faces(sky_size)
-        return {"type": "cubemap", "scale": float(scale),
-                **{key: mi.Bitmap(np.ascontiguousarray(faces[key], dtype=np.float32)) for key in _FACE_KEYS}}
-    path = Path(os.fspath(skybox))
-    if path.is_dir():
-        return {"type": "cubemap", "folder": str(path), "scale": float(scale)}
-    if not path.exists():
-        raise AssetError(path, "no such skybox: give a cube-map folder, an equirectangular image or an image file")
-    image = as_image(path, "srgb")
-    h, w = image.shape[:2]
-    if w == 2 * h:
-        return {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(image[..., :3])), "scale": float(scale)}
-    face = mi.Bitmap(np.ascontiguousarray(image[..., :3]))
-    return {"type": "cubemap", "scale": float(scale), **{key: face for key in _FACE_KEYS}}
 
 
 def integrator(max_depth: int = 6, hide_emitters: bool = False) -> dict:

@@ -107,8 +107,9 @@ def skybox(skybox=None, look="front", fov: float = 90.0, scale: float = 1.0, siz
     """The skybox alone, seen from its centre.
 
     ``skybox``: a cube-map folder (e.g. ``skybox_lake/``), an equirectangular
-    image, one image for all six faces (the parrot ``pic.png``), or ``"sky"``
-    (default, procedural). ``look``: front (-z), back, left, right, up, down.
+    image, one image for all six faces (the parrot ``pic.png``), or a procedural
+    sky: ``"cube_sky"`` (the default) or ``"sky"`` (the fits' structured sky); see
+    ``scenes.environments``. ``look``: front (-z), back, left, right, up, down.
     """
     directions = {"front": (0, 0, -1), "back": (0, 0, 1), "left": (-1, 0, 0), "right": (1, 0, 0),
                   "up": (0, 1, 0), "down": (0, -1, 0)}

@@ -66,7 +66,7 @@ def test_preset_dicts_load_twice():
 def test_missing_asset_is_an_asset_error(tmp_path):
     with pytest.raises(scenes.AssetError, match="missing.png: no such image file"):
         scenes.preset("bump", height=str(tmp_path / "missing.png"))
-    with pytest.raises(scenes.AssetError, match="nothere: no such skybox"):
+    with pytest.raises(scenes.AssetError, match="nothere: no such environment"):
         scenes.preset("skybox", skybox=str(tmp_path / "nothere"))
 
 
