@@ -4,10 +4,31 @@
 parts (parameterisation, losses, regularisers, views, metrics) are separate
 modules chosen by name in the config. See docs/fitting.md.
 """
-import materials  # noqa: F401  (first: Dr.Jit's libLLVM and the variant)
+try:
+    import materials  # noqa: F401  (first: Dr.Jit's libLLVM and the variant)
+except Exception as _error:  # materials.BackendError: no usable libLLVM, a bad PBRFIT_VARIANT, no GPU
+    # The package stays importable so that `pbrfit --help` works and `pbrfit` reports the problem
+    # in one line (fitting.cli.main imports materials again and catches it). The library names
+    # below raise the problem itself when first used (__getattr__).
+    _startup_error = _error
+else:
+    _startup_error = None
+    from .config import ConfigError, FitConfig, FitSettings, SceneConfig, TargetConfig, config_from_dict, load_config
+    from .optimize import FitError, FitResult, fit, run_fit_command
 
-from .config import ConfigError, FitConfig, FitSettings, SceneConfig, TargetConfig, config_from_dict, load_config
-from .optimize import FitError, FitResult, fit, run_fit_command
+_LIBRARY = {"ConfigError": "config", "FitConfig": "config", "FitSettings": "config", "SceneConfig": "config",
+            "TargetConfig": "config", "config_from_dict": "config", "load_config": "config",
+            "FitError": "optimize", "FitResult": "optimize", "fit": "optimize", "run_fit_command": "optimize"}
+
+
+def __getattr__(name):
+    """The library's names when ``materials`` could not start at import: retried, or its error raised."""
+    if name not in _LIBRARY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import materials  # noqa: F401  (raises the start-up problem, e.g. BackendError, to the caller)
+    from importlib import import_module
+
+    return getattr(import_module(f".{_LIBRARY[name]}", __name__), name)
 
 
 def demo_fit(out_dir, seconds: float = 60) -> dict:

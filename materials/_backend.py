@@ -1,7 +1,9 @@
 """Choose a working libLLVM and a Mitsuba variant *before* Dr.Jit starts.
 
 Why this module exists: Dr.Jit loads libLLVM when ``drjit`` is first imported
-(``import mitsuba`` does it too) and never again. Dr.Jit 1.5's CPU backend
+(``import mitsuba`` does it too) and never again. (Installed pbrfit also sets
+``DRJIT_LIBLLVM_PATH`` at interpreter start, see ``pbrfit_llvm.py``; this module
+covers running from a source tree and checks what the user set.) Dr.Jit 1.5's CPU backend
 aborts the whole process ("LLVM ERROR: Cannot select ... fminimum") when that
 library is LLVM 14 or 15, which is all a fresh Debian 12 machine has. So before
 anything imports ``drjit`` we point ``DRJIT_LIBLLVM_PATH`` at a suitable
@@ -14,14 +16,14 @@ This module must not import ``drjit`` or ``mitsuba`` at its top level.
 """
 from __future__ import annotations
 
-import glob
 import os
-import re
 import sys
-import sysconfig
 import warnings
 
-MIN_LLVM_MAJOR = 16
+# The search for a libLLVM is shared with the start-up hook (pbrfit-llvm.pth), which must not
+# import this package; these names stay importable from here.
+from pbrfit_llvm import (MIN_LLVM_MAJOR, _newest_suitable, _pip_candidates, _system_candidates,  # noqa: F401
+                         find_libllvm, llvm_version_from_path)
 DEFAULT_VARIANT = "llvm_ad_rgb"
 
 _INSTALL_ADVICE = (
@@ -33,66 +35,6 @@ _INSTALL_ADVICE = (
 
 class BackendError(RuntimeError):
     """Dr.Jit cannot run pbrfit's kernels with the libraries it has (or would load)."""
-
-
-def llvm_version_from_path(path: str) -> tuple[int, ...] | None:
-    """Version encoded in a libLLVM file name or its folder, e.g.
-
-    ``libLLVM-15.so.1`` -> (15,), ``libLLVM.so.23.1`` -> (23, 1),
-    ``/usr/lib/llvm-19/lib/libLLVM.so`` -> (19,). None when nothing says.
-    """
-    name = os.path.basename(path)
-    for pattern in (r"libLLVM-(\d+(?:\.\d+)*)", r"libLLVM\.so\.(\d+(?:\.\d+)*)", r"libLLVM\.(\d+(?:\.\d+)*)\.dylib"):
-        match = re.search(pattern, name)
-        if match:
-            return tuple(int(part) for part in match.group(1).split("."))
-    match = re.search(r"llvm-(\d+)", os.path.dirname(path))
-    if match:
-        return (int(match.group(1)),)
-    return None
-
-
-def _system_candidates() -> list[str]:
-    patterns = [
-        "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
-        "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
-        "/usr/lib/llvm-*/lib/libLLVM*.so*",
-        "/usr/lib64/libLLVM*.so*",
-        "/usr/lib/libLLVM*.so*",
-        "/usr/local/lib/libLLVM*.so*",
-    ]
-    return [p for pattern in patterns for p in glob.glob(pattern)]
-
-
-def _pip_candidates() -> list[str]:
-    """libLLVM shipped by pip packages into this environment's ``lib`` folder."""
-    folders = {os.path.join(sys.prefix, "lib"), os.path.join(sysconfig.get_paths()["data"], "lib")}
-    try:
-        from importlib import metadata
-
-        dist = metadata.distribution("karellen-llvm-core")
-        for file in dist.files or []:
-            if "libLLVM" in str(file):
-                folders.add(os.path.dirname(os.path.realpath(str(dist.locate_file(file)))))
-    except Exception:  # the package is optional where a system LLVM suffices
-        pass
-    return [p for folder in folders for p in glob.glob(os.path.join(folder, "libLLVM*.so*"))]
-
-
-def _newest_suitable(paths: list[str]) -> str | None:
-    best, best_version = None, ()
-    for path in paths:
-        if not os.path.isfile(path):
-            continue
-        version = llvm_version_from_path(path)
-        if version and version[0] >= MIN_LLVM_MAJOR and version > best_version:
-            best, best_version = path, version
-    return best
-
-
-def find_libllvm() -> str | None:
-    """The libLLVM that Dr.Jit should load: newest suitable system one, else pip's."""
-    return _newest_suitable(_system_candidates()) or _newest_suitable(_pip_candidates())
 
 
 def _wants_llvm() -> bool:
@@ -108,7 +50,8 @@ def configure_llvm() -> None:
         return  # macOS/Windows builds of Dr.Jit find a recent LLVM themselves
     user_path = os.environ.get("DRJIT_LIBLLVM_PATH")
     if user_path:
-        version = llvm_version_from_path(user_path)
+        # A link such as libLLVM.so says its version only through the file it points at.
+        version = llvm_version_from_path(user_path) or llvm_version_from_path(os.path.realpath(user_path))
         if version and version[0] < MIN_LLVM_MAJOR and _wants_llvm():
             raise BackendError(
                 f"DRJIT_LIBLLVM_PATH={user_path} is LLVM {version[0]}, with which Dr.Jit 1.5 aborts "
@@ -171,6 +114,7 @@ def choose_variant() -> str:
 
         if not dr.has_backend(dr.JitBackend.LLVM):
             raise BackendError(f"Dr.Jit's LLVM backend could not start; {_INSTALL_ADVICE}.")
+        _check_running_drjit()  # a libLLVM whose name told no version may still be 14/15
     if requested.startswith("cuda"):
         import drjit as dr
 

@@ -579,3 +579,22 @@ def test_bitmap_faces_and_bad_values():
         cubemap_dict(**bad)
     with pytest.raises(RuntimeError, match="`scale` must be a finite number >= 0, got -1"):
         mi.load_dict({**cubemap_dict(**flat_faces(4)), "scale": -1.0})
+
+
+@pytest.mark.parametrize("names", [("top.jpg", "py.jpg"), ("top.png", "top.jpg"), ("sky_up.png", "sky_roof.png")])
+def test_two_names_for_one_face_are_refused(tmp_path, names):
+    """Either file could be the face the folder's author meant: refuse, naming both."""
+    for name in ("px", "nx", "ny", "pz", "nz"):
+        write_image(tmp_path / f"{name}.png", np.full((2, 2, 3), 0.5, np.float32))
+    for name in names:
+        write_image(tmp_path / name, np.full((2, 2, 3), 0.5, np.float32))
+    with pytest.raises(AssetError, match=r"two files name cube-map face py \(\+Y, top\)") as error:
+        find_folder_faces(tmp_path)
+    assert all(name in str(error.value) for name in names) and str(tmp_path) in str(error.value)
+
+
+def test_variants_of_one_name_pick_the_shortest(tmp_path):
+    """``sorbin_up`` and ``sorbin_up_no_flip`` are one name and its variant, not two names."""
+    for name in ("sorbin_up.png", "sorbin_up_no_flip.png"):
+        write_image(tmp_path / name, np.full((2, 2, 3), 0.5, np.float32))
+    assert find_folder_faces(tmp_path)["py"].name == "sorbin_up.png"
