@@ -17,7 +17,8 @@ This module imports neither Mitsuba nor Dr.Jit, except ``bitmap_texture``.
 Refused, in one ``AssetError`` naming the file: a missing or unreadable file, a
 PNG whose image data stops early (Pillow would fill the missing rows with
 zeros), and an image larger than ``max_image_pixels()`` (checked from the file's
-header, before anything is decoded: an 8000x8000 PNG took 14.8 s and 3.4 GB).
+header, before anything is decoded: read whole, an 8000x8000 RGB PNG took 4.9 s and a
+peak of 1.31 GB of memory on a 2-core x86_64 CPU, shared; refused, under a millisecond).
 """
 from __future__ import annotations
 
@@ -34,8 +35,8 @@ from .errors import AssetError
 COLOR_SPACES = ("srgb", "linear")
 _LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tga", ".tif", ".tiff")
 
-#: Largest image read, in pixels: 8192 x 4096, an 8k equirectangular panorama (about 1.6 GB as
-#: float32 RGBA at the decoding peak). ``PBRFIT_MAX_IMAGE_PIXELS`` sets another bound.
+#: Largest image read, in pixels: 8192 x 4096, an 8k equirectangular panorama (0.4 GB as float32
+#: RGB once decoded). ``PBRFIT_MAX_IMAGE_PIXELS`` sets another bound.
 MAX_IMAGE_PIXELS = 8192 * 4096
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -53,8 +54,9 @@ def check_image_size(name, width: int, height: int) -> None:
     """Refuse an image of more than ``max_image_pixels()`` pixels before it is decoded."""
     limit = max_image_pixels()
     if int(width) * int(height) > limit:
+        example = ", 8192x4096" if limit == MAX_IMAGE_PIXELS else ""
         raise AssetError(name, f"image is {width}x{height} pixels ({width * height / 1e6:.1f} megapixels), over "
-                               f"pbrfit's limit of {limit} pixels ({limit / 1e6:.1f} megapixels, e.g. 8192x4096); "
+                               f"pbrfit's limit of {limit} pixels ({limit / 1e6:.1f} megapixels{example}); "
                                "downscale it, or raise the limit with PBRFIT_MAX_IMAGE_PIXELS")
 
 
