@@ -20,10 +20,35 @@ import os
 import sys
 import warnings
 
-# The search for a libLLVM is shared with the start-up hook (pbrfit-llvm.pth), which must not
-# import this package; these names stay importable from here.
-from pbrfit_llvm import (MIN_LLVM_MAJOR, _newest_suitable, _pip_candidates, _system_candidates,  # noqa: F401
-                         find_libllvm, llvm_version_from_path)
+
+
+def _llvm_search_module():
+    """``pbrfit_llvm``, the libLLVM search shared with the start-up hook (which must not import this package).
+
+    It sits beside this package, at the root of the source tree or of site-packages; an editable
+    install made before the module existed does not map it, so it is then loaded from there.
+    """
+    try:
+        import pbrfit_llvm
+    except ImportError:
+        import importlib.util
+
+        path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "pbrfit_llvm.py")
+        spec = importlib.util.spec_from_file_location("pbrfit_llvm", path)
+        pbrfit_llvm = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(pbrfit_llvm)
+        sys.modules["pbrfit_llvm"] = pbrfit_llvm
+    return pbrfit_llvm
+
+
+_search = _llvm_search_module()
+# These names stay importable from here.
+MIN_LLVM_MAJOR = _search.MIN_LLVM_MAJOR
+llvm_version_from_path = _search.llvm_version_from_path
+find_libllvm = _search.find_libllvm
+_system_candidates = _search._system_candidates
+_pip_candidates = _search._pip_candidates
+_newest_suitable = _search._newest_suitable
 DEFAULT_VARIANT = "llvm_ad_rgb"
 
 _INSTALL_ADVICE = (
