@@ -17,6 +17,10 @@
      "views": [{"image": "view_00.exr", "origin": [0, 1, 4], "target": [0, 0, 0], "up": [0, 1, 0]},
                {"image": "view_01.png", "to_world": [[...4x4 row-major...]], "fov": 30}],
      "held_out": ["view_01.png"]}
+
+``read_cameras`` checks the whole file before any image is read (unknown keys, NaN, a camera whose
+origin is its target, a singular or scaled matrix, a field of view outside [1, 170] degrees, a
+held-out name no view has): each problem is one ``AssetError`` line naming the file and the view.
 """
 from __future__ import annotations
 
@@ -29,7 +33,8 @@ import numpy as np
 import mitsuba as mi
 import drjit as dr
 
-from .config import ConfigError
+from .config import (MAX_RESOLUTION, MAX_TARGET_PIXELS, MAX_VIEWS, ConfigError, is_finite, is_number,
+                     number_vector, show, suggest)
 
 
 # ---------------------------------------------------------------- environment
@@ -267,40 +272,172 @@ def render_targets(scene, sensors, spp: int, seed: int = 0) -> list[np.ndarray]:
     return images
 
 
-def load_targets(config, scene_up=(0, 1, 0)) -> tuple[list, list, list, list]:
-    """Images and sensors from ``target.images`` and its ``cameras.json``: (sensors, images, held sensors, held images)."""
+# ---------------------------------------------------------------- cameras.json
+#: The keys of a cameras.json, and of each of its views.
+CAMERAS_KEYS = ("fov", "views", "held_out")
+VIEW_KEYS = ("image", "origin", "target", "up", "to_world", "fov")
+#: How far a to_world's rotation part may be from orthonormal: Mitsuba's perspective camera refuses
+#: any scale (measured: a column 1.0005 long is refused), and a float32 export is orthonormal to 1e-6.
+ORTHONORMAL_TOLERANCE = 1e-4
+
+
+def fov_problem(value) -> str | None:
+    """What is wrong with a field of view in degrees (None: nothing)."""
+    if not is_finite(value) or not 1 <= value <= 170:
+        return f"\"fov\" must be a number of degrees in [1, 170], got {show(value)}"
+    return None
+
+
+def look_at_problem(origin, target, up) -> str | None:
+    """What is wrong with a camera given as origin, target and up (None: nothing)."""
+    o, t, u = number_vector(origin, 3), number_vector(target, 3), number_vector(up, 3)
+    for name, value, vector in (("origin", origin, o), ("target", target, t), ("up", up, u)):
+        if vector is None:
+            return f"\"{name}\" must be three finite numbers [x, y, z], got {show(value)}"
+    gap = np.linalg.norm(np.subtract(t, o))
+    if not gap > 1e-9 * (1.0 + np.linalg.norm(o)):
+        return f"\"origin\" and \"target\" are the same point {show(o)}: the camera looks nowhere"
+    if not np.linalg.norm(u) > 1e-12:
+        return "\"up\" is the zero vector"
+    return None
+
+
+def to_world_problem(matrix) -> str | None:
+    """What is wrong with a camera-to-world matrix (None: a rotation and a translation, as Mitsuba needs)."""
+    shaped = (isinstance(matrix, (list, tuple)) and len(matrix) == 4
+              and all(isinstance(row, (list, tuple)) and len(row) == 4 for row in matrix))
+    if not shaped or not all(is_number(x) for row in matrix for x in row):
+        return f"\"to_world\" must be a 4x4 matrix of numbers (4 rows of 4), got {show(matrix)}"
+    if not all(is_finite(x) for row in matrix for x in row):
+        return "\"to_world\" has a non-finite entry (NaN or infinity)"
+    m = np.asarray(matrix, np.float64)
+    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
+        return f"\"to_world\" must be affine (last row [0, 0, 0, 1]), got last row {show(m[3].tolist())}"
+    rotation = m[:3, :3]
+    if abs(np.linalg.det(rotation)) < 1e-6:
+        return "\"to_world\" is singular (its 3x3 part has no inverse): not a camera"
+    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=ORTHONORMAL_TOLERANCE):
+        return ("\"to_world\" scales or shears (its 3x3 part is not orthonormal); Mitsuba's cameras take "
+                "a rotation and a translation only")
+    return None
+
+
+def read_cameras(path: Path) -> dict:
+    """A ``cameras.json`` read and checked: every problem is an ``AssetError`` naming the file (and the view)."""
+    from scenes.errors import AssetError
+
+    def refuse(problem):
+        raise AssetError(path, problem)
+
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as error:
+        raise AssetError(path, f"cannot read the cameras file ({error.strerror or error})") from None
+    except UnicodeDecodeError:
+        raise AssetError(path, "the cameras file is not UTF-8 text") from None
+
+    # NaN and Infinity literals are read as numbers (Python writes them so), to be refused below by the
+    # view that holds them.
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise AssetError(path, f"invalid JSON: {' '.join(str(error).split())}") from None
+    if not isinstance(data, dict):
+        refuse(f"must hold a JSON object {{\"views\": [...]}}, got {type(data).__name__}")
+    for key in data:
+        if key not in CAMERAS_KEYS:
+            refuse(f"has no key {show(key)}{suggest(key, CAMERAS_KEYS)}; known keys: {', '.join(CAMERAS_KEYS)}")
+    views = data.get("views")
+    if not isinstance(views, list) or not views:
+        refuse("needs a non-empty list \"views\"")
+    if len(views) > MAX_VIEWS:
+        refuse(f"has {len(views)} views, more than {MAX_VIEWS}")
+    if "fov" in data and fov_problem(data["fov"]):
+        refuse(fov_problem(data["fov"]))
+    held = data.get("held_out", [])
+    if not isinstance(held, list) or not all(isinstance(name, str) for name in held):
+        refuse(f"\"held_out\" must be a list of image names, got {show(held)}")
+    for i, view in enumerate(views):
+        problem = _view_problem(view)
+        if problem:
+            name = view.get("image") if isinstance(view, dict) else None
+            refuse(f"views[{i}] {problem}" + (f" (image {name!r})" if isinstance(name, str) else ""))
+    images = [view["image"] for view in views]
+    for name in held:
+        if name not in images:
+            refuse(f"\"held_out\" names {name!r}, which no view has{suggest(name, images)}")
+    return data
+
+
+def _view_problem(view) -> str | None:
+    """What is wrong with one entry of ``views`` (None: nothing), phrased to follow ``views[i]``."""
+    if not isinstance(view, dict):
+        return f"must be an object with \"image\" and a camera, got {show(view)}"
+    for key in view:
+        if key not in VIEW_KEYS:
+            return f"has no key {show(key)}{suggest(key, VIEW_KEYS)}; known keys: {', '.join(VIEW_KEYS)}"
+    if not isinstance(view.get("image"), str) or not view["image"].strip():
+        return "has no \"image\" (the image file's name, in the images folder)"
+    if "fov" in view and fov_problem(view["fov"]):
+        return fov_problem(view["fov"])
+    if "to_world" in view:
+        if any(k in view for k in ("origin", "target", "up")):
+            return "gives both \"to_world\" and \"origin\"/\"target\"/\"up\"; give one camera"
+        return to_world_problem(view["to_world"])
+    if not all(k in view for k in ("origin", "target")):
+        return "needs \"to_world\" or \"origin\" and \"target\""
+    return look_at_problem(view["origin"], view["target"], view.get("up", [0.0, 1.0, 0.0]))
+
+
+def _target_image(path: Path) -> np.ndarray:
+    """A target image as finite linear RGB (a grey image is repeated into the three channels)."""
+    from scenes.errors import AssetError
     from scenes.images import read_image
+
+    image = read_image(path, "srgb")
+    image = image[..., :3] if image.shape[-1] >= 3 else np.repeat(image[..., :1], 3, axis=-1)
+    height, width = image.shape[:2]
+    if max(height, width) > MAX_RESOLUTION:
+        raise AssetError(path, f"is {width}x{height}; a target may be at most {MAX_RESOLUTION} pixels a side")
+    bad = int(np.count_nonzero(~np.isfinite(image)))
+    if bad:
+        raise AssetError(path, f"has {bad} non-finite values (NaN or infinity); a target must be finite")
+    return np.ascontiguousarray(image, np.float32)
+
+
+def load_targets(config, scene_up=(0, 1, 0)) -> tuple[list, list, list, list]:
+    """Images and sensors from ``target.images`` and its ``cameras.json``: (sensors, images, held sensors, held images).
+
+    The whole cameras.json is checked before any image is read; every problem is one ``AssetError``
+    naming the file, and the view where it is one view's.
+    """
     from scenes.errors import AssetError
 
     t = config.target
     folder = config.resolve_path(t.images)
+    if not folder.is_dir():
+        raise AssetError(folder, "no such folder (target.images)")
     cameras_path = config.resolve_path(t.cameras) if t.cameras else folder / "cameras.json"
-    try:
-        data = json.loads(Path(cameras_path).read_text())
-    except OSError:
-        raise AssetError(cameras_path, "cannot read the cameras file") from None
-    except json.JSONDecodeError as error:
-        raise AssetError(cameras_path, f"invalid JSON: {error}") from None
-    views = data.get("views") if isinstance(data, dict) else None
-    if not isinstance(views, list) or not views:
-        raise AssetError(cameras_path, "needs a non-empty list \"views\"")
+    data = read_cameras(cameras_path)
     held_names = set(data.get("held_out", []))
     sensors, images, held_sensors, held_images = [], [], [], []
-    for i, view in enumerate(views):
-        if "image" not in view:
-            raise AssetError(cameras_path, f"views[{i}] has no \"image\"")
-        image = read_image(folder / view["image"], "srgb")[..., :3]
+    pixels = 0
+    for i, view in enumerate(data["views"]):
+        image = _target_image(folder / view["image"])
+        pixels += image.shape[0] * image.shape[1]
+        if pixels > MAX_TARGET_PIXELS:
+            raise AssetError(cameras_path, f"the views' images hold more than {MAX_TARGET_PIXELS} pixels together "
+                                           f"(at views[{i}]); use fewer or smaller images")
         fov = view.get("fov", data.get("fov", t.fov))
-        to_world = None
-        if "to_world" in view:
-            m = np.asarray(view["to_world"], np.float64)
-            if m.shape != (4, 4):
-                raise AssetError(cameras_path, f"views[{i}].to_world must be a 4x4 matrix")
-            to_world = mi.ScalarTransform4f(m.tolist())
-        elif not all(k in view for k in ("origin", "target")):
-            raise AssetError(cameras_path, f"views[{i}] needs \"to_world\" or \"origin\" and \"target\"")
-        sensor = make_sensor(view.get("origin", [0, 0, 1]), view.get("target", [0, 0, 0]),
-                             view.get("up", list(scene_up)), fov, image.shape[1], image.shape[0], to_world=to_world)
+        to_world = (mi.ScalarTransform4f(np.asarray(view["to_world"], np.float64).tolist())
+                    if "to_world" in view else None)
+        try:
+            sensor = make_sensor(view.get("origin", [0, 0, 1]), view.get("target", [0, 0, 0]),
+                                 view.get("up", list(scene_up)), fov, image.shape[1], image.shape[0],
+                                 to_world=to_world)
+        except RuntimeError as error:  # Mitsuba's own refusal, which the checks above should have caught
+            last = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+            raise AssetError(cameras_path, f"views[{i}]: Mitsuba refused the camera: {last}") from None
         if view["image"] in held_names:
             held_sensors.append(sensor)
             held_images.append(image)
@@ -352,5 +489,5 @@ def splat_counts(uv, shape) -> np.ndarray:
 
 
 __all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor", "batch_sensor",
-           "render_targets", "load_targets", "uv_observations", "splat_counts", "shapes_for_key",
-           "bounding_sphere", "view_directions"]
+           "render_targets", "load_targets", "read_cameras", "fov_problem", "look_at_problem", "to_world_problem",
+           "uv_observations", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]
