@@ -66,8 +66,8 @@ PLACEMENTS = ("sphere", "upper", "ring")
 
 # ---------------------------------------------------------------- limits
 # Far above any real fit; past them a value is a typo, and running it would exhaust memory or time
-# (measured before these limits: views = 100000 ran 30 s silently, metric_resolution = 20000 peaked
-# at 17 GB). docs/reliability.md lists them.
+# (as reported before these limits: views = 100000 ran 30 s silently, metric_resolution = 20000
+# peaked at 17 GB). docs/reliability.md lists them with what a fit at each limit costs.
 #: Views around the object (fitted plus held out), and views per step.
 MAX_VIEWS = 256
 #: Target image side, in pixels.
@@ -357,6 +357,8 @@ def _check_scene(s: SceneConfig, check: _Checker):
                    f"got {type(s.scene_dict).__name__}")
     if not isinstance(s.options, dict):
         check.fail(f"scene.options must be a table, e.g. {{ height = \"bump.png\" }}, got {show(s.options)}")
+    if s.options and s.scene_dict is not None:
+        check.fail("scene.options go to a glTF loader or a preset; a scene_dict takes none (build it with them)")
     check.text("scene.environment", s.environment, "\"sky\", an image file or a cube-map folder", optional=True)
     check.number("scene.environment_scale", s.environment_scale, 0, MAX_ENVIRONMENT_SCALE, lo_open=True)
     if not isinstance(s.lights, list):
