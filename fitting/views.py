@@ -277,7 +277,8 @@ def render_targets(scene, sensors, spp: int, seed: int = 0) -> list[np.ndarray]:
 CAMERAS_KEYS = ("fov", "views", "held_out")
 VIEW_KEYS = ("image", "origin", "target", "up", "to_world", "fov")
 #: How far a to_world's rotation part may be from orthonormal: Mitsuba's perspective camera refuses
-#: any scale (measured: a column 1.0005 long is refused), and a float32 export is orthonormal to 1e-6.
+#: any scale (measured: a column 1.0005 long is refused), and a float32 round trip of a rotation stays
+#: far inside it (tests/fitting/test_cameras.py).
 ORTHONORMAL_TOLERANCE = 1e-4
 
 
