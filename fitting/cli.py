@@ -169,14 +169,18 @@ def _demo_command(args) -> int:
 
 
 def _fit_command(args) -> int:
+    return run_fit_command(args.config, args.out, resume=args.resume, overwrite=args.overwrite)
+
+
+def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool = False) -> int:
     """``pbrfit fit``: 0 done, 1 diverged, 2 a user error, 130 interrupted (resume later)."""
     from scenes.errors import AssetError
 
     from . import ConfigError, FitError, fit, load_config
 
     try:
-        config = load_config(args.config)
-        result = fit(config, args.out, resume=args.resume, overwrite=args.overwrite)
+        config = load_config(config_path)
+        result = fit(config, out_dir, resume=resume, overwrite=overwrite)
     except (ConfigError, AssetError, FitError) as error:
         return _fail(error)
     except KeyboardInterrupt:  # while the targets render or the kernels compile: there is nothing to resume yet
@@ -191,7 +195,7 @@ def _fit_command(args) -> int:
     errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"
                      for n, p in result.report["params"].items() if p.get("rmse_seen") is not None)
     print(f"pbrfit: done in {result.report['seconds']:.1f} s, {result.report['iterations']} steps"
-          + (f"; {errs}" if errs else "") + f"; outputs in {args.out} (open {Path(args.out) / 'index.html'})")
+          + (f"; {errs}" if errs else "") + f"; outputs in {out_dir} (open {Path(out_dir) / 'index.html'})")
     return 0
 
 
