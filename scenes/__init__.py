@@ -17,4 +17,19 @@ def load_gltf(path, **options) -> dict:
     return _load_gltf(path, **options)
 
 
-__all__ = ["AssetError", "PRESETS", "asset", "assets_dir", "load_gltf", "preset", "preset_names"]
+def gltf_provenance(path, **options):
+    """Which glTF node, mesh, primitive and material made each shape and parameter (``scenes.gltf.gltf_provenance``)."""
+    from .gltf import gltf_provenance as _gltf_provenance
+
+    return _gltf_provenance(path, **options)
+
+
+def export_fitted_gltf(source, out, fitted, options=None):
+    """The model with fitted material values written in, as a ``.glb`` (``scenes.gltf_export``)."""
+    from .gltf_export import export_fitted_gltf as _export
+
+    return _export(source, out, fitted, options)
+
+
+__all__ = ["AssetError", "PRESETS", "asset", "assets_dir", "export_fitted_gltf", "gltf_provenance", "load_gltf",
+           "preset", "preset_names"]

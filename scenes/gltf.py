@@ -71,7 +71,8 @@ from .gltf_io import Document, read_container
 from .images import bitmap_texture, image_from_bytes, srgb_to_linear
 from .mikktspace import generate_tangents
 
-__all__ = ["load_gltf", "read_gltf"]
+__all__ = ["load_gltf", "read_gltf", "gltf_provenance", "GltfProvenance", "ShapeSource", "ParameterSource",
+           "PARAMETER_SLOTS"]
 
 _FLOAT = [(5126, False)]
 _UV_TYPES = [(5126, False), (5121, True), (5123, True)]
@@ -783,7 +784,8 @@ def read_gltf(path, scene=None, repair_normals=False):
 
     Each primitive dict has ``positions`` (N, 3), ``faces`` (F, 3), ``normals`` (N, 3), ``uvs`` (N, 2) or
     None, ``tangents`` (N, 4) or None (float64 / int64 numpy), ``material`` (index or None), ``name``
-    and ``where`` (for messages); cameras and lights are lists of (glTF index, 4x4 world matrix).
+    and ``where`` (for messages), ``node``, ``mesh`` and ``primitive`` (the glTF indices it comes
+    from); cameras and lights are lists of (glTF index, 4x4 world matrix).
 
     Problems of the container, buffers, accessors, meshes and nodes are found here (numpy only);
     those of materials, images, cameras and lights when ``load_gltf`` builds them; all before
@@ -830,6 +832,7 @@ def read_gltf(path, scene=None, repair_normals=False):
             if geo["normals"] is None:
                 geo = _flat(geo)
             geo["name"] = f"{geo['name']}_n{node_index}_p{p_index}"
+            geo["node"], geo["mesh"], geo["primitive"] = node_index, mesh_index, p_index  # provenance
             geometries.append(geo)
     if not geometries:
         raise doc.error("the scene has no triangle to render (no mesh, or only points/lines)")
@@ -863,6 +866,11 @@ def _safe_id(text, taken):
         name = f"{base}_{k}"
     taken.add(name)
     return name
+
+
+def _shape_keys(geometries, taken) -> list[str]:
+    """The scene-dict key (and Mitsuba id) of each primitive's shape, in order; ``gltf_provenance`` names them alike."""
+    return [_safe_id(f"shape_{g['name']}", taken) for g in geometries]
 
 
 def load_gltf(path, *, scene=None, camera=None, auto_camera=None, view=(0.0, 0.25, 1.0), fov=40.0,
@@ -935,13 +943,12 @@ def load_gltf(path, *, scene=None, camera=None, auto_camera=None, view=(0.0, 0.2
     else:
         result["integrator"] = {"type": integrator or "path", "max_depth": int(max_depth)}
     taken = set()
-    for g in geometries:
+    for key, g in zip(_shape_keys(geometries, taken), geometries):
         if shared_bsdf is not None:
             bsdf_object, radiance, needs_tangents = shared_bsdf, None, False
         else:
             bsdf_object, radiance = builder.build(g["material"])
             needs_tangents = _has_normal_map(doc, g["material"])
-        key = _safe_id(f"shape_{g['name']}", taken)
         result[key] = _mesh(doc, g, key, bsdf_object, radiance, needs_tangents)
     result["sensor"] = sensor
     for key, light in emitters.items():
@@ -1007,3 +1014,113 @@ def _mesh(doc, g, key, bsdf_object, radiance, needs_tangents):
         mesh.add_attribute("vertex_tangent", 3, mi.Float(tangents[:, :3].astype(np.float32).ravel()))
         mesh.add_attribute("vertex_bitangent_sign", 1, mi.Float(tangents[:, 3].astype(np.float32)))
     return mesh
+
+
+# ================================================================================= provenance
+class Slot:
+    """Where a ``gltf_pbr`` parameter comes from in a glTF material (what ``_MaterialBuilder`` reads)."""
+
+    def __init__(self, texture: str, factor: str | None, channels: tuple, colorspace: str, in_pbr: bool):
+        self.texture = texture          # the textureInfo's key: "metallicRoughnessTexture"
+        self.factor = factor            # the factor multiplied into the texels, None where there is none
+        self.channels = channels        # the image channels the parameter reads: (1,) = G
+        self.colorspace = colorspace    # "srgb" (8-bit sRGB codes) or "linear"
+        self.in_pbr = in_pbr            # under pbrMetallicRoughness (else on the material itself)
+
+    def container(self, material: dict) -> dict:
+        """The JSON object holding the textureInfo and factor (created empty where missing)."""
+        return material.setdefault("pbrMetallicRoughness", {}) if self.in_pbr else material
+
+    def __repr__(self):
+        return f"Slot({self.texture!r}, channels={self.channels})"
+
+
+#: Scene parameter name (``<shape>.bsdf[.bsdf...].<name>.data|value``) -> its glTF slot. The loader bakes the
+#: factor into the texels (texel = factor x texture), so a scene value is the product, in linear units.
+PARAMETER_SLOTS = {
+    "base_color": Slot("baseColorTexture", "baseColorFactor", (0, 1, 2), "srgb", True),
+    "roughness": Slot("metallicRoughnessTexture", "roughnessFactor", (1,), "linear", True),
+    "metallic": Slot("metallicRoughnessTexture", "metallicFactor", (2,), "linear", True),
+    "occlusion": Slot("occlusionTexture", None, (0,), "linear", False),
+    "normals": Slot("normalTexture", None, (0, 1, 2), "linear", False),
+}
+
+
+class ShapeSource:
+    """The glTF origin of one shape of a loaded scene."""
+
+    def __init__(self, key, node, mesh, primitive, material):
+        self.key, self.node, self.mesh, self.primitive, self.material = key, node, mesh, primitive, material
+
+    def __repr__(self):
+        return (f"ShapeSource({self.key!r}, node={self.node}, mesh={self.mesh}, primitive={self.primitive}, "
+                f"material={self.material})")
+
+
+class ParameterSource:
+    """The glTF origin of one scene parameter: material, slot, texture (None: a factor), parameter name."""
+
+    def __init__(self, key, shape, material, name, slot, texture):
+        self.key, self.shape, self.material, self.name, self.slot, self.texture = \
+            key, shape, material, name, slot, texture
+
+    def __repr__(self):
+        return (f"ParameterSource({self.key!r}, material={self.material}, {self.name!r} in "
+                f"{self.slot.texture if self.texture is not None else self.slot.factor}, texture={self.texture})")
+
+
+class GltfProvenance:
+    """Which glTF node, mesh, primitive and material produced each shape and parameter of ``load_gltf``'s scene.
+
+    ``shapes``: {shape key: ShapeSource}, in the scene dict's order. ``parameter(key)`` reads a key as
+    ``mi.traverse(mi.load_dict(scene))`` names it: the shape's key first (a material shared by several
+    primitives is one BSDF object, which Mitsuba lists under the first shape that uses it; any of
+    them names the same material), then the BSDF's wrappers (``normal_map``, ``mask``, ``twosided``),
+    then the parameter's name and ``data`` (a texture) or ``value`` (a constant).
+    """
+
+    def __init__(self, path, json_doc, shapes, bsdf):
+        self.path, self.json, self.shapes, self.bsdf = Path(path), json_doc, shapes, bsdf
+
+    def material_of(self, shape_key):
+        return self.shapes[shape_key].material
+
+    def parameter(self, key: str) -> ParameterSource:
+        """The source of a scene parameter key; ``KeyError`` (with the reason) when it has no glTF slot."""
+        parts = key.split(".")
+        shape = self.shapes.get(parts[0])
+        if shape is None:
+            raise KeyError(f"{key}: no shape {parts[0]!r} in the scene loaded from {self.path.name}")
+        if len(parts) < 4 or parts[1] != "bsdf" or parts[-1] not in ("data", "value"):
+            what = "emission" if len(parts) > 1 and parts[1] == "emitter" else "this parameter"
+            raise KeyError(f"{key}: {what} has no glTF material slot that pbrfit writes")
+        if isinstance(self.bsdf, dict):
+            raise KeyError(f"{key}: the scene was loaded with a bsdf dict that replaces every material")
+        name = parts[-2]
+        slot = PARAMETER_SLOTS.get(name)
+        if slot is None:
+            raise KeyError(f"{key}: {name!r} has no glTF material slot (writable: {', '.join(PARAMETER_SLOTS)})")
+        if shape.material is None:
+            raise KeyError(f"{key}: {shape.key} has glTF's default material (no material in the file to write)")
+        material = self.json["materials"][shape.material]
+        holder = material.get("pbrMetallicRoughness", {}) if slot.in_pbr else material
+        info = holder.get(slot.texture)
+        texture = info.get("index") if isinstance(info, dict) else None
+        return ParameterSource(key, shape.key, shape.material, name, slot, texture)
+
+
+def gltf_provenance(path, **options) -> GltfProvenance:
+    """The provenance of ``load_gltf(path, **options)``'s scene, recomputed from the file and the options.
+
+    Reads and checks the geometry like the loader (the same shapes, in the same order, with the same
+    keys) but decodes no image; options that only place cameras or lights are accepted and ignored.
+    """
+    import inspect
+
+    bound = inspect.signature(load_gltf).bind(path, **options)  # unknown options: TypeError, like load_gltf
+    bound.apply_defaults()
+    args = bound.arguments
+    doc, geometries, _, _ = read_gltf(path, scene=args["scene"], repair_normals=args["repair_normals"])
+    keys = _shape_keys(geometries, set())
+    shapes = {k: ShapeSource(k, g["node"], g["mesh"], g["primitive"], g["material"]) for k, g in zip(keys, geometries)}
+    return GltfProvenance(path, doc.json, shapes, args["bsdf"])
