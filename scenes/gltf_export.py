@@ -1,5 +1,10 @@
 """A fit's answer carried back into glTF: the source model rewritten as one self-contained ``.glb``.
 
+At the end of a fit of a glTF model (``fitting``'s ``FitResult.params``, each with its scene ``key``)::
+
+    scenes.export_fitted_gltf(config.resolve_path(config.scene.gltf), out_dir / "fitted.glb",
+                              {p.key: p.answer() for p in result.params}, config.scene.options)
+
 ``export_fitted_gltf(source, out, fitted, options)`` takes the model a fit loaded
 (``scenes.load_gltf(source, **options)``), the fitted values keyed by the scene
 parameter keys of that scene (``mi.traverse`` names them, e.g.
@@ -67,7 +72,7 @@ from .gltf import PARAMETER_SLOTS, gltf_provenance
 from .gltf_io import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC, Document, read_container
 from .images import linear_to_srgb
 
-__all__ = ["export_fitted_gltf", "export_fit", "QUANTISATION_BOUND"]
+__all__ = ["export_fitted_gltf", "QUANTISATION_BOUND"]
 
 #: The worst difference between a fitted value and the one the written 8-bit texel gives back, per colour space:
 #: half a code; for sRGB, times the largest slope of the sRGB decoding curve (2.4 / 1.055 at 1).
@@ -99,13 +104,6 @@ def export_fitted_gltf(source, out, fitted: dict, options: dict | None = None) -
     partial.write_bytes(data)
     os.replace(partial, out)  # atomic: a reader never sees half a file
     return out
-
-
-def export_fit(config, params, out) -> Path:
-    """The one call at the end of a fit: ``config`` a ``FitConfig`` with ``scene.gltf``, ``params`` the fit's
-    ``FittedParam`` list (``key`` and ``answer()``), ``out`` the ``.glb`` to write."""
-    path = config.resolve_path(config.scene.gltf) if hasattr(config, "resolve_path") else config.scene.gltf
-    return export_fitted_gltf(path, out, {p.key: p.answer() for p in params}, dict(config.scene.options))
 
 
 # ----------------------------------------------------------------------------- fitted values
