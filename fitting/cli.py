@@ -49,6 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--spp", type=int, help="samples per pixel")
     render.add_argument("--size", help="image size WIDTHxHEIGHT, e.g. 512x512")
     render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--denoise", action="store_true",
+                        help="denoise the picture (Intel Open Image Denoise, CPU): for looking at, not for measuring")
     render.add_argument("--out", type=Path, required=True, help="output .png (tonemapped sRGB) or .exr (linear)")
 
     commands.add_parser("presets", help="list the presets and their options")
@@ -90,7 +92,7 @@ def _render_command(args) -> int:
     from scenes import presets
     from scenes.presets.common import parse_size
 
-    from .render import render
+    from .render import render, render_denoised
     from scenes.images import write_image
 
     _check_output(args.out)
@@ -129,7 +131,8 @@ def _render_command(args) -> int:
         if args.spp:
             overrides["spp"] = args.spp
         scene = presets.preset(args.preset, **overrides)
-    image = render(scene, spp=args.spp, seed=args.seed, desc=args.preset or args.model.name)
+    render_for_display = render_denoised if args.denoise else render
+    image = render_for_display(scene, spp=args.spp, seed=args.seed, desc=args.preset or args.model.name)
     write_image(args.out, image)
     print(f"wrote {args.out} ({image.shape[1]}x{image.shape[0]})")
     return 0

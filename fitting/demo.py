@@ -5,6 +5,10 @@ Procedural scenes always; the course's real assets too when they are found
 can read them; and a short fit at the end. Every image is written as soon as
 it is rendered; one that fails is reported on the page (and in the exit
 status) without losing the others.
+
+Display only: the path-traced pictures are denoised (``fitting.render.denoise_rendered``:
+Intel Open Image Denoise guided by albedo and normal buffers), the picture as rendered is
+kept in ``images/raw/``, and the short fit's targets and renders are never denoised.
 """
 from __future__ import annotations
 
@@ -25,6 +29,11 @@ class Entry:
     image: str | None = None
     seconds: float | None = None
     error: str | None = None
+    #: The picture as rendered, before denoising (None where it was not denoised), and the two times.
+    raw_image: str | None = None
+    render_seconds: float | None = None
+    denoise_seconds: float | None = None
+    note: str | None = None
 
 
 def _gallery(quick: bool):
@@ -71,6 +80,10 @@ def _gallery(quick: bool):
     return [(s, t, n, {**o, "size": size}) for s, t, n, o in items]
 
 
+#: Presets whose pictures have no Monte Carlo noise to remove (the sky seen directly): left as rendered.
+_NOT_DENOISED = ("skybox",)
+
+
 def _gltf_gallery(quick: bool):
     """The course's glTF models, with their own materials and as mirrors, when the assets are present."""
     from scenes.assets import asset
@@ -103,12 +116,9 @@ def _gltf_scene(model: str, skybox, size, spp) -> dict:
 def run_demo(out_dir, quick: bool = False, fit: bool = True) -> Path:
     """Render the gallery into ``out_dir``; return the path of its ``index.html``."""
     from scenes import presets
-    from scenes.images import write_image
-
-    from .render import render
 
     out = Path(out_dir)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "images" / "raw").mkdir(parents=True, exist_ok=True)
     entries: list[Entry] = []
     items = _gallery(quick) + _gltf_gallery(quick)
     started = time.perf_counter()
@@ -121,9 +131,7 @@ def run_demo(out_dir, quick: bool = False, fit: bool = True) -> Path:
                 scene = _gltf_scene(options["model"], options.get("skybox"), options["size"], options["spp"])
             else:
                 scene = presets.preset(name, **options)
-            image = render(scene, progress=False)  # the demo prints a line per picture instead
-            write_image(out / filename, image)
-            entry.image = filename
+            entry.image, entry.raw_image = _render_entry(out, filename, scene, name not in _NOT_DENOISED, entry)
         except Exception as exc:  # one broken picture must not lose the others
             entry.error = f"{exc.__class__.__name__}: {exc}"
             (out / "errors.log").open("a").write(f"{title}\n{traceback.format_exc()}\n")
@@ -152,6 +160,33 @@ def run_demo(out_dir, quick: bool = False, fit: bool = True) -> Path:
     return index
 
 
+def _render_entry(out: Path, filename: str, scene, denoise: bool, entry: Entry):
+    """Render one picture (denoised for display where ``denoise``, the raw one kept beside it); (image, raw)."""
+    from scenes.images import write_image
+
+    from .render import DenoiseError, denoise_rendered, load_scene, render
+
+    t0 = time.perf_counter()
+    scene = load_scene(scene)
+    image = render(scene, progress=False)  # the demo prints a line per picture instead
+    entry.render_seconds = round(time.perf_counter() - t0, 2)
+    if not denoise:
+        write_image(out / filename, image)
+        return filename, None
+    raw = f"images/raw/{Path(filename).name}"
+    write_image(out / raw, image)
+    t1 = time.perf_counter()
+    try:
+        clean = denoise_rendered(scene, image)
+    except DenoiseError as exc:  # no denoiser here: the picture as rendered still makes the gallery
+        entry.note = f"not denoised: {exc}"
+        write_image(out / filename, image)
+        return filename, None
+    entry.denoise_seconds = round(time.perf_counter() - t1, 2)
+    write_image(out / filename, clean)
+    return filename, raw
+
+
 def _format_options(options: dict) -> str:
     parts = []
     for key, value in options.items():
@@ -161,6 +196,15 @@ def _format_options(options: dict) -> str:
             value = Path(value).name or value
         parts.append(f"{key}={value}")
     return ", ".join(parts)
+
+
+def _timing(e: Entry) -> str:
+    """'2.1 s (render 1.9 s + denoise 0.2 s, as rendered: images/raw/...)' for a figure's caption."""
+    if e.seconds is None:
+        return "? s"
+    if e.denoise_seconds is None:
+        return f"{e.seconds} s" + (f"; {e.note}" if e.note else "")
+    return f"{e.seconds} s (render {e.render_seconds} s + denoise {e.denoise_seconds} s; as rendered: {e.raw_image})"
 
 
 def _write_index(out: Path, entries: list[Entry], fit_section: dict | None) -> Path:
@@ -175,7 +219,7 @@ def _write_index(out: Path, entries: list[Entry], fit_section: dict | None) -> P
                        else f"<div class='error'>{html.escape(e.error or 'not rendered')}</div>")
             body.append(f"<figure>{picture}<figcaption><b>{html.escape(e.title)}</b><br>"
                         f"<code>{html.escape(e.preset)}</code> {html.escape(_format_options(e.options))}"
-                        f"<br><small>{e.seconds if e.seconds is not None else '?'} s</small></figcaption></figure>")
+                        f"<br><small>{html.escape(_timing(e))}</small></figcaption></figure>")
         body.append("</div>")
     if fit_section:
         body.append(f"<h2>{html.escape(fit_section.get('title', 'Short fit'))}</h2>")
@@ -193,7 +237,9 @@ def _write_index(out: Path, entries: list[Entry], fit_section: dict | None) -> P
 figure{{margin:0;width:260px}} img{{width:256px;image-rendering:pixelated;border:1px solid #ccc}}
 figcaption{{font-size:13px}} .error{{width:256px;height:120px;background:#fee;color:#900;font-size:12px;overflow:auto}}</style>
 </head><body><h1>pbrfit demo</h1><p>The course's scenes (HAI719I labs "Textures" and "PBR rendering"),
-rendered physically based with Mitsuba 3 (<code>llvm_ad_rgb</code>). PNGs are tonemapped sRGB.</p>
+rendered physically based with Mitsuba 3 (<code>llvm_ad_rgb</code>). PNGs are tonemapped sRGB. Path-traced pictures
+are denoised for display (Intel Open Image Denoise, guided by albedo and normals); each one as rendered is in
+<code>images/raw/</code>. Nothing a fit measures is ever denoised.</p>
 {''.join(body)}</body></html>"""
     index = out / "index.html"
     index.write_text(page)

@@ -4,6 +4,10 @@ Why passes: one ``mi.render`` call is one kernel over width × height × spp
 lanes; splitting the samples into equal passes (different seeds, averaged)
 bounds memory, gives a progress bar, and reuses the same compiled kernel for
 every pass (same spp each time; the seed is an opaque value).
+
+Denoising (``denoise``, ``render_denoised``) is for display images only (the demo's
+gallery, ``pbrfit render --denoise``): Intel Open Image Denoise on the CPU, guided by
+albedo and normal buffers from Mitsuba's ``aov`` integrator.
 """
 from __future__ import annotations
 
@@ -103,3 +107,67 @@ def timed_render(scene, spp: int, seed: int = 0) -> tuple[np.ndarray, float]:
     dr.eval(image)
     dr.sync_thread()
     return np.array(image, dtype=np.float32), time.perf_counter() - start
+
+
+# ----------------------------------------------------------------------------- denoising (display images only)
+class DenoiseError(ValueError):
+    """The denoiser is missing or failed. A ValueError, so that the command line reports it as one line."""
+
+
+#: Samples per pixel of the albedo and normal buffers the denoiser is guided by (cheap: one bounce, no lighting).
+AUX_SPP = 16
+
+
+def denoise(image, albedo=None, normal=None) -> np.ndarray:
+    """Intel Open Image Denoise (``pyoidn``, on the CPU) on a linear HDR image (H, W, 3 or 4); alpha is kept.
+
+    For pictures a person looks at: never for a fit's targets or anything measured, since the
+    denoiser's output is a prediction, not an estimate whose error is known. ``albedo`` (in [0, 1])
+    and ``normal`` (in [-1, 1]), (H, W, 3) each, guide it to keep texture and geometry edges.
+    """
+    try:
+        import pyoidn
+    except ImportError as exc:
+        raise DenoiseError(f"denoise: Intel Open Image Denoise is not available ({exc}); "
+                           "install the pyoidn package") from None
+    image = np.asarray(image, np.float32)
+    colour = np.ascontiguousarray(np.maximum(image[..., :3], 0.0))  # HDR input must be non-negative
+    guides = [None if g is None else np.ascontiguousarray(np.asarray(g, np.float32)[..., :3]) for g in (albedo, normal)]
+    if guides[0] is not None:
+        guides[0] = np.clip(guides[0], 0.0, 1.0)
+    if guides[1] is not None:
+        guides[1] = np.clip(guides[1], -1.0, 1.0)
+    try:
+        result = pyoidn.denoise(colour, guides[0], guides[1], hdr=True)
+    except Exception as exc:  # the library's own failure (a broken install, an unsupported CPU)
+        raise DenoiseError(f"denoise: Intel Open Image Denoise failed ({exc.__class__.__name__}: {exc})") from None
+    result = np.asarray(result, np.float32)
+    if result.shape != colour.shape or not np.all(np.isfinite(result)):
+        raise DenoiseError("denoise: Intel Open Image Denoise returned an unusable image")
+    return np.concatenate([result, image[..., 3:]], axis=2) if image.shape[2] > 3 else result
+
+
+def auxiliary_buffers(scene, spp: int = AUX_SPP, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(albedo, shading normal) of the first visible surface, from Mitsuba's ``aov`` integrator."""
+    import drjit as dr
+    import mitsuba as mi
+
+    scene = load_scene(scene)
+    aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,normal:sh_normal"})
+    buffers = mi.render(scene, integrator=aov, spp=spp, seed=seed)
+    dr.eval(buffers)
+    buffers = np.array(buffers, dtype=np.float32)
+    return buffers[..., 0:3], buffers[..., 3:6]
+
+
+def denoise_rendered(scene, image, seed: int = 0) -> np.ndarray:
+    """``image`` (a render of ``scene``) denoised, guided by the scene's albedo and normal buffers."""
+    albedo, normal = auxiliary_buffers(scene, seed=seed + 7919)  # another seed: the guides' noise is independent
+    return denoise(image, albedo, normal)
+
+
+def render_denoised(scene, spp: int | None = None, seed: int = 0, progress: bool = True,
+                    desc: str = "render") -> np.ndarray:
+    """``render`` for display: the image denoised (``denoise_rendered``); never for what a fit measures."""
+    scene = load_scene(scene)
+    return denoise_rendered(scene, render(scene, spp=spp, seed=seed, progress=progress, desc=desc), seed)

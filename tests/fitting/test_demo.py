@@ -23,6 +23,10 @@ def test_demo_writes_each_image_and_reports_failures(tmp_path, monkeypatch):
     assert (out / "images" / "00_textured_quad.png").is_file() and (out / "images" / "02_skybox.png").is_file()
     record = json.loads((out / "gallery.json").read_text())
     assert [e["error"] is None for e in record] == [True, False, True]
+    # Display only: the path-traced quad is denoised and kept as rendered beside it; the sky is left alone.
+    assert record[0]["raw_image"] == "images/raw/00_textured_quad.png" and record[0]["denoise_seconds"] is not None
+    assert (out / record[0]["raw_image"]).is_file() and record[2]["raw_image"] is None
+    assert "images/raw/00_textured_quad.png" in page
 
 
 def test_reference_docs_are_up_to_date():
