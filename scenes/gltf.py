@@ -6,6 +6,9 @@ vertices baked in), its ``gltf_pbr`` material (wrapped in ``normal_map`` and
 ``mask`` where needed), an ``area`` emitter for emissive materials, the camera
 and the KHR_lights_punctual lights. ``mi.load_dict`` takes the result as it is;
 its ``shape_*``/``light_*`` entries can be merged into another scene dict.
+``gltf_provenance(path, **options)`` says which node, mesh, primitive and material
+made each shape and each material parameter key (``scenes.gltf_export`` writes a
+fit's values back into the file with it).
 
 Options (all keyword):
 
@@ -1027,9 +1030,10 @@ class Slot:
         self.colorspace = colorspace    # "srgb" (8-bit sRGB codes) or "linear"
         self.in_pbr = in_pbr            # under pbrMetallicRoughness (else on the material itself)
 
-    def container(self, material: dict) -> dict:
-        """The JSON object holding the textureInfo and factor (created empty where missing)."""
-        return material.setdefault("pbrMetallicRoughness", {}) if self.in_pbr else material
+    def holder(self, material: dict) -> dict:
+        """The JSON object holding the textureInfo and the factor ({} where the material has none)."""
+        held = material.get("pbrMetallicRoughness", {}) if self.in_pbr else material
+        return held if isinstance(held, dict) else {}
 
     def __repr__(self):
         return f"Slot({self.texture!r}, channels={self.channels})"
@@ -1103,8 +1107,7 @@ class GltfProvenance:
         if shape.material is None:
             raise KeyError(f"{key}: {shape.key} has glTF's default material (no material in the file to write)")
         material = self.json["materials"][shape.material]
-        holder = material.get("pbrMetallicRoughness", {}) if slot.in_pbr else material
-        info = holder.get(slot.texture)
+        info = slot.holder(material).get(slot.texture)
         texture = info.get("index") if isinstance(info, dict) else None
         return ParameterSource(key, shape.key, shape.material, name, slot, texture)
 

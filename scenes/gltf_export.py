@@ -101,8 +101,12 @@ def export_fitted_gltf(source, out, fitted: dict, options: dict | None = None) -
     data = writer.glb_bytes()
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")
-    partial.write_bytes(data)
-    os.replace(partial, out)  # atomic: a reader never sees half a file
+    try:
+        partial.write_bytes(data)
+        os.replace(partial, out)  # atomic: a reader never sees half a file
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise AssetError(out, f"cannot be written ({exc.strerror or exc})") from None
     return out
 
 
@@ -348,24 +352,19 @@ class _Writer:
                 continue
             if all(not e.is_map for e in fitted_here) and len(fitted_here) == len(names) \
                     and not self._needs_alpha(material, texture_key):
-                self._container(material, texture_key).pop(texture_key)  # the factors hold every value now
+                _slot_of(texture_key).holder(material).pop(texture_key)  # the factors hold every value now
                 continue
             plans[texture_key] = fitted_here
         for group in self._groups(material, plans):
             self._rewrite_group(material, group, plans)
 
-    @staticmethod
-    def _container(material, texture_key):
-        in_pbr = next(s.in_pbr for s in PARAMETER_SLOTS.values() if s.texture == texture_key)
-        return material.setdefault("pbrMetallicRoughness", {}) if in_pbr else material
-
     def _slots(self, material) -> dict:
         """{textureInfo key: textureInfo} of the slots pbrfit writes, as the material has them now."""
         found = {}
         for slot in PARAMETER_SLOTS.values():
-            holder = material.get("pbrMetallicRoughness", {}) if slot.in_pbr else material
-            if isinstance(holder.get(slot.texture), dict):
-                found[slot.texture] = holder[slot.texture]
+            info = slot.holder(material).get(slot.texture)
+            if isinstance(info, dict):
+                found[slot.texture] = info
         return found
 
     @staticmethod
@@ -458,6 +457,10 @@ class _Writer:
             return original.shape[:2]
         shapes = [v.shape[:2] for v in written.values() if v is not None]
         return max(shapes, key=lambda s: s[0] * s[1]) if shapes else original.shape[:2]
+
+
+def _slot_of(texture_key: str):
+    return next(s for s in PARAMETER_SLOTS.values() if s.texture == texture_key)
 
 
 def _expand(codes: np.ndarray, channels: int) -> np.ndarray:
