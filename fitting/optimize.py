@@ -377,6 +377,24 @@ class _Writer:
                    title=", ".join(fp.name for fp in run.problem.fitted))
         write_index(self.out, report)
 
+    def fitted_model(self, run: FitRun) -> dict | None:
+        """``fitted.glb``: the input glTF model with the answer in its materials, for other tools. A model part
+        the format cannot carry is reported (one line in the report), and the fit's own outputs stand."""
+        config = run.problem.config
+        if not config.scene.gltf:
+            return None
+        from scenes import export_fitted_gltf
+        from scenes.errors import AssetError
+
+        answers = {fp.key: (answer if fp.kind == "map" else answer.ravel()[0] if answer.size == 1 else answer)
+                   for fp, answer in ((fp, run.latents.estimate(fp.key)) for fp in run.problem.fitted)}
+        try:
+            path = export_fitted_gltf(config.resolve_path(config.scene.gltf), self.out / "fitted.glb", answers,
+                                      config.scene.options)
+        except AssetError as error:
+            return {"file": None, "problem": str(error)}
+        return {"file": path.name}
+
     def finish(self, run: FitRun, status: str, message: str) -> dict:
         held_psnr = {}
         if status != "interrupted":
@@ -388,6 +406,8 @@ class _Writer:
             if self.folder:
                 write_side_by_side(self.out / "renders", run.problem)
         report = run.report(status, message, status != "interrupted", held_psnr, self.config_print)
+        if self.folder and status != "interrupted":
+            report["fitted_model"] = self.fitted_model(run)
         if self.folder:
             meta, arrays = run.checkpoint(self.config_print)
             meta["target_counts"] = [len(run.problem.targets), len(run.problem.held_targets)]

@@ -323,7 +323,8 @@ def write_index(out: Path, report: dict):
     parts.append("<h2>Renders (target | fit | 4x difference)</h2>")
     for png in sorted((out / "renders").glob("view_*.png")) if (out / "renders").is_dir() else []:
         figure(f"renders/{png.name}", png.stem)
-    files = [rel for rel in ("report.json", "coverage.exr", f"checkpoint/{CHECKPOINT_NAME}") if (out / rel).is_file()]
+    files = [rel for rel in ("fitted.glb", "report.json", "coverage.exr", f"checkpoint/{CHECKPOINT_NAME}")
+             if (out / rel).is_file()]
     parts.append("<h2>Files</h2><ul>" + "".join(f"<li><a href='{esc(r)}'>{esc(r)}</a></li>" for r in files)
                  + "</ul></body></html>")
     text = "\n".join(parts)
