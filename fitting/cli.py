@@ -176,7 +176,7 @@ def _fit_command(args) -> int:
 
 
 def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool = False) -> int:
-    """``pbrfit fit``: 0 done, 1 diverged, 2 a user error, 130 interrupted (resume later)."""
+    """``pbrfit fit``: 0 done, 1 diverged or failed late (best maps kept), 2 a user error, 130 interrupted."""
     from scenes.errors import AssetError
 
     from . import ConfigError, FitError, fit, load_config
@@ -186,13 +186,17 @@ def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool 
         result = fit(config, out_dir, resume=resume, overwrite=overwrite)
     except (ConfigError, AssetError, FitError) as error:
         return _fail(error)
-    except KeyboardInterrupt:  # while the targets render or the kernels compile: there is nothing to resume yet
-        print("pbrfit: interrupted before the first step; nothing saved", file=sys.stderr)
+    except KeyboardInterrupt:  # while the targets render or the kernels compile
+        checkpoint = Path(out_dir) / "checkpoint" / "state.npz"
+        if checkpoint.is_file():
+            print(f"pbrfit: interrupted; {checkpoint} is kept as it was; continue with --resume", file=sys.stderr)
+        else:
+            print("pbrfit: interrupted before the first step; nothing saved", file=sys.stderr)
         return 130
     if result.status == "interrupted":
         print(f"pbrfit: {result.message}", file=sys.stderr)
         return 130
-    if result.status == "diverged":
+    if result.status in ("diverged", "failed"):
         print(f"pbrfit: error: {result.message}", file=sys.stderr)
         return 1
     errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"

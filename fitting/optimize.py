@@ -61,7 +61,7 @@ MEDIAN_WINDOW = 25
 
 @dataclass
 class FitResult:
-    status: str  # "completed", "interrupted", "diverged"
+    status: str  # "completed", "interrupted", "diverged", "failed"
     message: str
     maps: dict  # name -> physical array at the fitted resolution
     report: dict
@@ -289,21 +289,73 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
                 bar.update(run)
                 if run.state.step % config.fit.checkpoint_every == 0:
                     run.held_out()
-                    writer.save(run, "running", "")
+                    with _deferred_interrupt(reraise=True):
+                        writer.save(run, "running", "")
         except _Stop as stop:
             status, message = stop.status, stop.message
         except KeyboardInterrupt:
-            status = "interrupted"
-            message = f"interrupted at step {run.state.step}; the checkpoint is saved" + (
-                f" in {folder.checkpoint_dir}; continue with --resume" if folder else "")
-            run.state.interruptions += 1
+            status, message = _interrupted(run, folder)
+        except Exception as error:  # noqa: BLE001  (a failure late in a run must not lose what it computed)
+            if "KeyboardInterrupt" in str(error):  # Dr.Jit re-raises a Ctrl-C inside its loops as a RuntimeError
+                status, message = _interrupted(run, folder)
+            else:
+                status, message = "failed", _failure(error, run, folder)
         finally:
             bar.close()
-        if status == "diverged" or not all(np.all(np.isfinite(a)) for a in run.answers().values()):
+        if status in ("diverged", "failed") or not all(np.all(np.isfinite(a)) for a in run.answers().values()):
             run.keep_best()
-        report = writer.finish(run, status, message)
+        with _deferred_interrupt():  # a second Ctrl-C must not tear the final checkpoint and report
+            report = writer.finish(run, status, message)
     return FitResult(status, message, {fp.name: run.latents.estimate(fp.key) for fp in run.problem.fitted},
                      report, folder.path if folder else None, run.problem.fitted)
+
+
+def _interrupted(run: FitRun, folder) -> tuple[str, str]:
+    run.state.interruptions += 1
+    return "interrupted", (f"interrupted at step {run.state.step}; the checkpoint is saved"
+                           + (f" in {folder.checkpoint_dir}; continue with --resume" if folder else ""))
+
+
+def _failure(error: BaseException, run: FitRun, folder) -> str:
+    """The one-line message of a run that failed late, its traceback kept in ``errors.log``."""
+    import traceback
+
+    first = " ".join(str(error).split()) or type(error).__name__
+    message = (f"failed at step {run.state.step} ({type(error).__name__}: {first[:300]}); the best maps "
+               f"(step {run.state.best_step}) are kept")
+    if folder:
+        with open(folder.path / "errors.log", "a") as log:
+            log.write(f"{message}\n{traceback.format_exc()}\n")
+        message += f"; details in {folder.path / 'errors.log'}"
+    return message
+
+
+class _deferred_interrupt:
+    """Hold Ctrl-C until a block of writes is done (main thread only: signals go there); ``reraise`` raises it
+    afterwards, otherwise it is dropped (the fit is ending anyway)."""
+
+    def __init__(self, reraise: bool = False):
+        self.reraise, self.caught, self.previous = reraise, False, None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._hold)
+        return self
+
+    def _hold(self, signum, frame):
+        self.caught = True
+
+    def __exit__(self, kind, value, tb):
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+        if self.caught and self.reraise and kind is None:
+            raise KeyboardInterrupt
+        return False
 
 
 def _compile(run: FitRun):

@@ -45,6 +45,7 @@ import mitsuba as mi
 import drjit as dr
 
 from .fittable import Fittable
+from .parameters import check_finite_texture
 from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, texture_channels
 
 
@@ -62,6 +63,7 @@ class Bump(PerturbedBSDF):
         if "height" not in props.keys():
             raise ValueError("bump: `height` (a 1-channel texture) is required")
         self.height = props.get_texture("height")
+        check_finite_texture("bump", "height", self.height)
         channels = texture_channels(self.height)
         if channels is not None and channels != 1:
             raise ValueError(f"bump: `height` must be a 1-channel texture, got {channels} channels")

@@ -38,6 +38,7 @@ import mitsuba as mi
 import drjit as dr
 
 from .fittable import Fittable
+from .parameters import check_finite_texture
 from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, texture_channels
 
 
@@ -53,6 +54,7 @@ class NormalMap(PerturbedBSDF):
         if "normals" not in props.keys():
             raise ValueError("normal_map: `normals` (an RGB texture) is required")
         self.normals = props.get_texture("normals")
+        check_finite_texture("normal_map", "normals", self.normals)
         channels = texture_channels(self.normals)
         if channels is not None and channels not in (3, 4):
             raise ValueError(f"normal_map: `normals` must be an RGB texture, got {channels} channel(s)")

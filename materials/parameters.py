@@ -70,3 +70,13 @@ def _check_texture(plugin: str, name: str, texture: mi.Texture, lo: float, hi: f
             span = f"[{lo:g}, {hi:g}]" if hi is not None else f">= {lo:g}"
             extreme = arr.min() if arr.min() < lo else arr.max()
             raise ValueError(f"{plugin}: `{name}` texture values must lie in {span}, got {extreme:g}")
+
+
+def check_finite_texture(plugin: str, name: str, texture: mi.Texture) -> None:
+    """Raise ValueError when a texture's texels are not all finite (a NaN height would render black pixels)."""
+    params = mi.traverse(texture)
+    for key in ("data", "value"):
+        if key in params:
+            arr = np.array(params[key], dtype=float)
+            if arr.size and not np.all(np.isfinite(arr)):
+                raise ValueError(f"{plugin}: `{name}` texture holds non-finite values")

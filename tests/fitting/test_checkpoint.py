@@ -163,3 +163,68 @@ def test_the_divergence_guard_ignores_one_lucky_near_zero_loss():
             break
     else:
         pytest.fail("a loss 100x above its running median's best must stop the fit")
+
+
+def test_a_failure_late_in_a_run_keeps_the_best_maps_and_a_final_report(tmp_path):
+    def explode(step, grads):
+        if step == 4:
+            raise RuntimeError("a render failed")
+        return grads
+
+    out = tmp_path / "out"
+    result = fit(map_config(), out, grad_hook=explode)
+    assert result.status == "failed" and "failed at step 4 (RuntimeError: a render failed)" in result.message
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "failed" and report["final"]
+    assert (out / "maps" / "roughness.exr").is_file() and (out / "errors.log").is_file()
+    assert np.all(np.isfinite(result.maps["roughness"]))
+
+
+def test_a_ctrl_c_that_drjit_wraps_in_a_runtime_error_is_an_interruption(tmp_path):
+    def wrapped_interrupt(step, grads):
+        if step == 2:
+            raise RuntimeError("drjit.while_loop(): KeyboardInterrupt")
+        return grads
+
+    result = fit(map_config(), tmp_path / "out", grad_hook=wrapped_interrupt)
+    assert result.status == "interrupted" and "--resume" in result.message
+
+
+def test_a_second_ctrl_c_during_a_checkpoint_waits_for_it(tmp_path, monkeypatch):
+    """SIGINT arriving while the checkpoint is written: the write completes, then the fit stops as interrupted."""
+    import signal
+
+    import fitting.optimize as optimize
+
+    real = optimize.write_checkpoint
+    calls = []
+
+    def write_and_get_interrupted(folder, meta, arrays):
+        calls.append(meta["state"]["step"])
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)  # delivered while the write is under way
+        real(folder, meta, arrays)
+
+    monkeypatch.setattr(optimize, "write_checkpoint", write_and_get_interrupted)
+    out = tmp_path / "out"
+    result = fit(map_config(), out)
+    assert result.status == "interrupted" and calls[0] == 2
+    meta, _ = read_checkpoint(out / "checkpoint")
+    assert meta["state"]["step"] == 2, "the checkpoint of the step being saved is whole"
+    assert fit(map_config(), out, resume=True).status == "completed"
+
+
+def test_the_command_says_a_checkpoint_is_kept_when_interrupted_early(tmp_path, capsys, monkeypatch):
+    from fitting import cli
+
+    out = _interrupted(tmp_path)
+    config = tmp_path / "fit.toml"
+    config.write_text("[scene]\npreset = \"pbr_spheres\"\n[fit]\nparams = [\"roughness\"]\n")
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("fitting.fit", interrupt)
+    assert cli.run_fit_command(config, out, resume=True) == 130
+    err = capsys.readouterr().err
+    assert "state.npz is kept as it was; continue with --resume" in err and "nothing saved" not in err
