@@ -34,6 +34,8 @@ class Latents:
         #: Steps taken at the current level (the average's warm-up), and the running average (None: none yet).
         self.level_steps = {fp.key: 0 for fp in fitted}
         self.averages: dict = {fp.key: None for fp in fitted}
+        #: The running mean of the squared latents, beside the average: the iterates' spread around it.
+        self.squares: dict = {}
 
     # -------------------------------------------------------------- values
     def set_physical(self, fp: FittedParam, physical: np.ndarray, level: int):
@@ -41,6 +43,7 @@ class Latents:
         self.levels[fp.key] = level
         self.set_latent(fp.key, fp.mapping.inverse(physical))
         self.averages[fp.key] = None
+        self.squares.pop(fp.key, None)
         self.level_steps[fp.key] = 0
 
     def set_latent(self, key: str, latent: np.ndarray):
@@ -100,8 +103,24 @@ class Latents:
             d = min(decay, (n - 1) / (n + 4))
             current = dr.detach(self.adam[key])
             avg = self.averages[key]
+            square = self.squares.get(key)
             self.averages[key] = mi.TensorXf(current) if avg is None else d * avg + (1 - d) * current
-        dr.schedule(self.averages)
+            self.squares[key] = current * current if avg is None or square is None else \
+                d * square + (1 - d) * current * current
+        dr.schedule(self.averages, self.squares)
+
+    def iterate_spread(self, key: str) -> np.ndarray | None:
+        """The standard deviation of the recent iterates around their average, in physical units (None: no
+        average yet); the answer (the average) still wanders by a fraction of it (fitting/uncertainty.py)."""
+        avg, square = self.averages.get(key), self.squares.get(key)
+        if avg is None or square is None:
+            return None
+        fp = self.fitted[key]
+        a = np.asarray(avg.numpy(), np.float64)
+        var = np.maximum(np.asarray(square.numpy(), np.float64) - a * a, 0.0)
+        h = 1e-4  # the mapping's slope at the average, by central differences (numpy)
+        slope = np.abs(fp.mapping.forward(a + h) - fp.mapping.forward(a - h)) / (2 * h)
+        return (np.sqrt(var) * slope).reshape(fp.shape_at(self.levels[key]))
 
     def set_level(self, fp: FittedParam, level: int):
         """Move a map to ladder ``level``: latent and average upsampled bilinearly (a rare host round trip);
@@ -114,6 +133,7 @@ class Latents:
         avg = self.averages[key]
         self.levels[key] = level
         self.set_latent(key, latent)
+        self.squares.pop(key, None)  # the spread is measured afresh at the new level
         # The average carries over: the answer stays smooth across the switch, where the new level's first
         # noisy steps would otherwise be all there is to report.
         self.averages[key] = None if avg is None else mi.TensorXf(
@@ -131,6 +151,8 @@ class Latents:
             arrays[f"adam_t::{key}"] = np.asarray(t.numpy(), np.uint32).reshape(-1)[:1]
             if self.averages[key] is not None:
                 arrays[f"average::{key}"] = np.asarray(self.averages[key].numpy(), np.float32)
+            if self.squares.get(key) is not None:
+                arrays[f"square::{key}"] = np.asarray(self.squares[key].numpy(), np.float32)
         return arrays
 
     def load_arrays(self, arrays: dict, levels: dict, level_steps: dict):
@@ -146,6 +168,11 @@ class Latents:
             self.adam.state[key] = (value, promoted, lr, (t, m, v, vmax))
             avg = arrays.get(f"average::{key}")
             self.averages[key] = None if avg is None else mi.TensorXf(np.ascontiguousarray(avg, np.float32))
+            square = arrays.get(f"square::{key}")
+            if square is None:
+                self.squares.pop(key, None)
+            else:
+                self.squares[key] = mi.TensorXf(np.ascontiguousarray(square, np.float32))
 
     def snapshot(self) -> dict:
         """The current answers' latents (Dr.Jit arrays are values: a reference is a snapshot)."""
@@ -159,6 +186,7 @@ class Latents:
                 continue  # taken at another ladder level: keep the current one
             self.set_latent(key, np.asarray(latent.numpy(), np.float32))
             self.averages[key] = None
+            self.squares.pop(key, None)
 
 
 __all__ = ["Latents", "ADAM_EPSILON"]

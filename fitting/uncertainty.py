@@ -1,0 +1,190 @@
+"""An uncertainty for every fitted texel: a Laplace approximation from the views' pixel derivatives.
+
+Model: each target pixel channel is the render plus Gaussian noise of variance
+``s²`` (target noise, render noise and what the model cannot explain). Around
+the answer, the negative log-likelihood's Gauss-Newton curvature for texel
+``i`` is ``H_i = sum_p (dI_p / d theta_i)² / s²`` over every pixel of every
+fitted view, and with the prior that a value is anywhere in its range (a
+uniform, of variance ``(hi - lo)² / 12``) the posterior standard deviation is
+``sigma_i = (H_i + 12 / (hi - lo)²)^-1/2``. A texel that no pixel sees gets the
+prior's spread; one the lighting cannot reveal (its derivative is zero)
+likewise.
+
+The diagonal ``sum_p J_pi²`` is estimated without forming the Jacobian: for a
+random-sign image ``z`` (+-1 per pixel channel), backpropagating ``sum(z * I)``
+gives ``J^T z``, and ``E[(J^T z)_i²] = sum_p J_pi²``. Monte Carlo noise in each
+derivative would bias a square upwards (a noisy texel would look certain), so
+each probe is differentiated twice with independent adjoint seeds and the
+*product* of the two is averaged: its expectation is the square of the true
+derivative. ``s²`` is the mean squared residual of the answer on the fitted
+views (so a model that cannot explain the images widens every sigma).
+
+Neglected, and why it is acceptable here: correlations between texels (a
+texel shares pixels with its bilinear neighbours; the diagonal approximation
+then understates the joint spread), and between parameters (a metal whose base
+colour absorbs the difference can look like a dielectric: measured by the
+calibration on synthetic fits, docs/fitting.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+import drjit as dr
+import mitsuba as mi
+
+from .resample import resize
+
+#: How far an exponential average (decay d) of iterates that are correlated over about 1 / (1 - beta1) steps
+#: wanders, relative to the iterates' own spread: sqrt((1 - d) / (1 + d) / (1 - beta1)) = 0.36 at d = 0.95,
+#: beta1 = 0.8 (the defaults).
+AVERAGE_WANDER = 0.36
+#: Independent estimates of the residual's gradient; the mean of their pairwise products estimates its square.
+GRADIENT_ESTIMATES = 3
+#: A texel is *identifiable* when its sigma is at most this fraction of its range.
+IDENTIFIABLE_SIGMA = 0.05
+
+
+@dataclass
+class Uncertainty:
+    sigma: dict  # key -> sigma (physical units), shaped like the answer
+    noise_variance: float  # s², per pixel channel
+    seconds: float
+
+
+def _leaves(problem, answers: dict):
+    """The answer put into the scene as gradient-tracking leaves, one per fitted key."""
+    leaves, widths = {}, {}
+    for fp in problem.fitted:
+        array = np.ascontiguousarray(np.asarray(answers[fp.key], np.float32))
+        value = fp.scene_value(mi.TensorXf(array))
+        leaf = dr.detach(value)
+        dr.enable_grad(leaf)
+        leaves[fp.key] = leaf
+        if fp.kind == "map":
+            widths[fp.key] = array.shape[1]
+    problem.put(leaves, widths)
+    return leaves
+
+
+def _grad_of(fp, leaf, shape) -> np.ndarray:
+    """d/d(answer) from the scene leaf's gradient, reshaped like the answer (a constant sums its 2 x 2 map)."""
+    g = np.asarray(dr.grad(leaf).numpy(), np.float64)
+    if fp.kind == "constant":
+        g = g.reshape(-1, fp.channels).sum(axis=0) if g.size != fp.channels else g.ravel()
+    return g.reshape(shape)
+
+
+def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
+                      spread: dict | None = None) -> Uncertainty:
+    """Sigma of every fitted texel around ``answers`` {key: physical array}; see the module docstring.
+
+    ``spread`` {key: array}: the optimiser's iterates' standard deviation around the answer (their average);
+    the average itself still wanders by ``AVERAGE_WANDER`` of it, which is added to the statistical spread."""
+    import time
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([seed, 7717])
+    shapes = {fp.key: np.shape(answers[fp.key]) for fp in problem.fitted}
+    curvature = {key: np.zeros(shape) for key, shape in shapes.items()}
+    residual, count = 0.0, 0
+    leaves = _leaves(problem, answers)
+    # Two independent estimates of the residual's gradient J^T r, summed over the views (see ``offset``).
+    gradient = [{key: np.zeros(shape) for key, shape in shapes.items()} for _ in range(GRADIENT_ESTIMATES)]
+    for v, sensor in enumerate(problem.sensors):
+        target = problem.target_tensors[v]
+        for half in range(GRADIENT_ESTIMATES):
+            s = 40_000 + 31 * v + 2 * half
+            image = mi.render(problem.scene, problem.params, sensor=sensor, spp=4 * spp, seed=s, seed_grad=s + 1)
+            r = image - target
+            dr.backward(0.5 * dr.sum(dr.square(r).array))
+            r = np.asarray(dr.detach(r).numpy(), np.float64)
+            residual += float(np.sum(r * r))
+            count += r.size
+            for fp in problem.fitted:
+                gradient[half][fp.key] += _grad_of(fp, leaves[fp.key], shapes[fp.key])
+            for leaf in leaves.values():
+                dr.clear_grad(leaf)
+        for k in range(probes):
+            z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
+            products = None
+            grads = []
+            for half in range(2):  # two independent adjoint estimates of J^T z
+                s = 1000 + 97 * v + 13 * k
+                image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s,
+                                  seed_grad=s + 500_000 + half)
+                dr.backward(dr.sum((image * z).array))
+                grads.append({fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted})
+                for leaf in leaves.values():
+                    dr.clear_grad(leaf)
+            for key in curvature:
+                curvature[key] += grads[0][key] * grads[1][key] / probes
+    noise = max(residual / max(count, 1), 1e-12)
+    sigma = {}
+    for fp in problem.fitted:
+        span = fp.mapping.hi - fp.mapping.lo
+        jtj = np.maximum(curvature[fp.key], 0.0)
+        posterior = 1.0 / (jtj / noise + 12.0 / span ** 2)
+        # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
+        # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
+        # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
+        # was 7x smaller than its error). Capped at the prior's spread.
+        pairs = [gradient[a][fp.key] * gradient[b][fp.key]
+                 for a in range(GRADIENT_ESTIMATES) for b in range(a + 1, GRADIENT_ESTIMATES)]
+        step2 = np.maximum(np.mean(pairs, axis=0), 0.0) / np.maximum(jtj, 1e-30) ** 2
+        wander = 0.0
+        if spread and spread.get(fp.key) is not None:
+            wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
+        sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
+    return Uncertainty(sigma, noise, time.perf_counter() - t0)
+
+
+def summarise(problem, fp, answer, sigma) -> dict:
+    """Report figures of one parameter on the metric grid: identifiable fraction (seen texels with sigma at most
+    5 % of the range), RMSE over them, the calibration (share of seen texels within 2 sigma of the truth)."""
+    span = fp.mapping.hi - fp.mapping.lo
+    out = {"sigma_median": float(np.median(sigma))}
+    if fp.metric_shape is None:  # a scene constant: one value
+        s = float(np.max(sigma))
+        out["identifiable_fraction"] = float(s <= IDENTIFIABLE_SIGMA * span)
+        if fp.truth is not None:
+            err = float(np.max(np.abs(np.asarray(answer).ravel() - fp.truth.ravel())))
+            out["calibration"] = float(err <= 2 * s)
+            if out["identifiable_fraction"]:
+                out["rmse_identifiable"] = float(np.sqrt(np.mean((np.asarray(answer).ravel() - fp.truth.ravel()) ** 2)))
+        return out
+    grid = fp.metric_shape
+    sig = np.asarray(sigma, np.float64)
+    ans = np.asarray(answer, np.float64)
+    if fp.kind == "constant":
+        sig = np.broadcast_to(sig.ravel()[: fp.channels], (*grid, fp.channels))
+        ans = np.broadcast_to(ans.ravel()[: fp.channels], (*grid, fp.channels))
+    sig = np.sqrt(np.maximum(resize(sig * sig, grid), 0.0)).max(axis=-1)
+    seen = fp.metric_coverage > 0
+    identifiable = seen & (sig <= IDENTIFIABLE_SIGMA * span)
+    out["identifiable_fraction"] = float(identifiable.sum() / max(seen.sum(), 1))
+    if fp.truth is not None:
+        fit = resize(ans, grid)
+        truth = fp.truth_metric
+        if fp.offset_invariant:  # only differences are seen: compare after removing the seen means
+            fit = fit - fit[seen].mean(axis=0)
+            truth = truth - truth[seen].mean(axis=0)
+        err = np.abs(fit - truth).max(axis=-1)
+        out["calibration"] = float(np.mean(err[seen] <= 2 * sig[seen])) if seen.any() else None
+        if identifiable.any():
+            d = (fit - truth)[identifiable]
+            out["rmse_identifiable"] = float(np.sqrt(np.mean(d * d)))
+    return out
+
+
+def warning_for(fp, figures: dict) -> str | None:
+    """One line when a parameter is mostly unidentifiable under this lighting and these views."""
+    fraction = figures.get("identifiable_fraction")
+    if fraction is None or fraction >= 0.5:
+        return None
+    return (f"{fp.name}: {100 * fraction:.0f} % of seen texels identifiable under this lighting; "
+            "add views or a sharper environment")
+
+
+__all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA"]
