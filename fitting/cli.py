@@ -5,6 +5,7 @@
     pbrfit presets
     pbrfit demo --out DIR
     pbrfit fit CONFIG.toml --out DIR [--resume]
+    pbrfit study STUDY.toml --out DIR [--scheduler ADDRESS] [--workers N] [--resume]
 
 User mistakes (a missing or unreadable file, an unknown preset, a bad size)
 print one line, ``pbrfit: error: ...``, and exit with status 2; nothing is
@@ -62,6 +63,14 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("config", type=Path)
     fit.add_argument("--out", type=Path, required=True)
     fit.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+
+    study = commands.add_parser("study", help="many fits (grid x methods x seeds) on a Dask cluster, with charts")
+    study.add_argument("study", type=Path, help="the study file (TOML, see docs/studies.md)")
+    study.add_argument("--out", type=Path, required=True)
+    study.add_argument("--scheduler", help="an existing Dask scheduler, e.g. tcp://HOST:8786 (default: a local "
+                       "cluster sized to this machine)")
+    study.add_argument("--workers", type=int, help="worker processes of the local cluster")
+    study.add_argument("--resume", action="store_true", help="keep the finished runs, resume the interrupted ones")
     return parser
 
 
@@ -177,9 +186,17 @@ def _fit_command(args) -> int:
     return int(run_fit_command(args.config, args.out, resume=args.resume))
 
 
+def _study_command(args) -> int:
+    from .study import run_study_command
+
+    return run_study_command(args.study, args.out, scheduler=args.scheduler, workers=args.workers,
+                             resume=args.resume)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"render": _render_command, "presets": _presets_command, "demo": _demo_command, "fit": _fit_command}
+    handlers = {"render": _render_command, "presets": _presets_command, "demo": _demo_command, "fit": _fit_command,
+                "study": _study_command}
     try:
         # Imported here so that `pbrfit --help` is instant and bootstrap errors are reported as one line.
         import materials  # noqa: F401
