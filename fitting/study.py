@@ -301,13 +301,23 @@ def _raise_in_thread(ident: int, exc=KeyboardInterrupt) -> None:
 
 
 def stop_study(token: str) -> int:
-    """On a worker: stop the study's queued runs and interrupt its running ones; returns how many ran."""
+    """On a worker: stop the study's queued runs and ask its running ones to stop; returns how many ran.
+
+    A fit stops at its next step (it then saves its checkpoint, as on Ctrl-C); the tutorial loop, which
+    has no checkpoint, is interrupted where it is.
+    """
     with _LOCK:
         _STOPPED.add(token)
-        running = [ident for (tok, _), ident in _RUNNING.items() if tok == token]
-        for ident in running:
-            _raise_in_thread(ident)
+        running = [entry for (tok, _), entry in _RUNNING.items() if tok == token]
+        for entry in running:
+            _request_stop(entry)
     return len(running)
+
+
+def _request_stop(entry: dict) -> None:
+    entry["stop"].set()
+    if not entry["cooperative"]:
+        _raise_in_thread(entry["thread"])
 
 
 def worker_name() -> str:
@@ -412,27 +422,31 @@ def run_one(run: dict, out_root: str, token: str, threads, timeout: float | None
                                               "axes": run["axes"], "base": run["source"], "baseline": run["baseline"],
                                               "config": run["data"]}, indent=1, default=str))
     key = (token, run["id"])
+    stop = threading.Event()
+    entry = {"thread": threading.get_ident(), "stop": stop, "cooperative": run["baseline"] is None and _FIT_HAS_HOOK}
     timer, timed_out = None, threading.Event()
     if timeout:
         def on_timeout():
             with _LOCK:
                 if key in _RUNNING:
                     timed_out.set()
-                    _raise_in_thread(_RUNNING[key])
+                    _request_stop(entry)
         timer = threading.Timer(timeout, on_timeout)
         timer.daemon = True
     try:
         with _LOCK:
-            _RUNNING[key] = threading.get_ident()
+            _RUNNING[key] = entry
         if timer is not None:
             timer.start()
-        report = _execute(run, out, resume)
+        report = _execute(run, out, resume, stop)
         row.update(_summary(report))
     except KeyboardInterrupt:
         row.update(status="interrupted", message="interrupted before the first step")
     except Exception as error:  # noqa: BLE001  (failures are data: record it, let the others finish)
         message = " ".join(str(error).split()) or type(error).__name__
-        row.update(status="error", message=f"{type(error).__name__}: {message}")
+        # An interruption that landed inside Dr.Jit comes back wrapped in its RuntimeError.
+        status = "interrupted" if stop.is_set() else "error"
+        row.update(status=status, message=f"{type(error).__name__}: {message}")
     finally:
         if timer is not None:
             timer.cancel()
@@ -446,7 +460,20 @@ def run_one(run: dict, out_root: str, token: str, threads, timeout: float | None
     return row
 
 
-def _execute(run: dict, out: Path, resume: bool) -> dict:
+def _fit_has_hook() -> bool:
+    import inspect
+
+    from .optimize import fit
+
+    return "grad_hook" in inspect.signature(fit).parameters
+
+
+#: Whether ``fit`` takes a per-step hook: then a stop request is honoured at the next step, where the fit
+#: saves its checkpoint; otherwise it is raised in the fit's thread.
+_FIT_HAS_HOOK = _fit_has_hook()
+
+
+def _execute(run: dict, out: Path, resume: bool, stop: threading.Event) -> dict:
     """The fit itself; its report dict."""
     from .config import config_from_dict
     from .optimize import fit
@@ -454,7 +481,15 @@ def _execute(run: dict, out: Path, resume: bool) -> dict:
     config = config_from_dict(copy.deepcopy(run["data"]), base_dir=run["base_dir"], path=run["source"])
     if run["baseline"] is not None:
         return _baseline_report(config, run["baseline"], out)
-    return fit(config, out, resume=resume).report
+    if not _FIT_HAS_HOOK:
+        return fit(config, out, resume=resume).report
+
+    def stop_at_step(step, grads):
+        if stop.is_set():
+            raise KeyboardInterrupt  # the fit's own Ctrl-C path: checkpoint, status "interrupted"
+        return grads
+
+    return fit(config, out, resume=resume, grad_hook=stop_at_step).report
 
 
 def _threads_here(threads_by_worker: dict) -> int:
@@ -593,7 +628,8 @@ def run_study(study_path, out_dir, scheduler: str | None = None, workers: int | 
     for run in study.runs:
         if run.invalid and run.id not in rows:
             rows[run.id] = _invalid_row(run)
-    todo = [r for r in study.runs if r.id not in rows]
+    # Two cells can be the same fit (under design = "axes", a value equal to the base point's): one run.
+    todo = list({r.id: r for r in study.runs if r.id not in rows}.values())
     out.mkdir(parents=True, exist_ok=True)
     token = f"{out}:{time.time()}"
     interrupted = False
@@ -712,8 +748,9 @@ def table_of(study: Study, rows: dict):
 
     records = []
     for run in study.runs:
-        row = dict(rows.get(run.id) or {"id": run.id, "method": run.method, "seed": run.seed, **run.axes,
-                                        "axis": run.varied, "status": "pending", "message": ""})
+        row = dict(rows.get(run.id) or {"status": "pending", "message": ""})
+        # The run's own grid values (the result may be shared with another cell that is the same fit).
+        row.update({"id": run.id, "method": run.method, "seed": run.seed, **run.axes, "axis": run.varied})
         records.append(row)
     frame = pd.DataFrame.from_records(records)
     head = ["id", "method", "seed"] + study.axes + ["status", "message", "seconds", "iterations"]

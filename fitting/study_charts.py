@@ -92,7 +92,8 @@ def pareto_chart(frame, path: Path, title: str = "") -> None:
         ax.set_yscale("log")
     ax.set_title(title or "speed against accuracy (squares: runs counted as failures)", fontsize=9)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -148,7 +149,8 @@ def stability_chart(rows: list, axes: list, path: Path) -> None:
             grid[0, j].set_yscale("log")
     grid[0, 0].set_ylabel("median map error")
     grid[1, 0].set_ylabel("failure rate")
-    grid[0, 0].legend(fontsize=7)
+    if grid[0, 0].get_legend_handles_labels()[0]:
+        grid[0, 0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

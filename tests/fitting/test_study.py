@@ -230,3 +230,13 @@ def test_an_external_scheduler_runs_the_study_on_its_workers(tmp_path):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=5)
+
+
+def test_a_cell_that_is_the_base_point_is_the_same_run(tmp_path):
+    path = write_study(tmp_path, 'design = "axes"\n[grid]\n"fit.spp" = [1, 2]\n')  # the base has spp = 1
+    study = studies.load_study(path)
+    assert len(study.runs) == 3 and study.runs[0].id == study.runs[1].id != study.runs[2].id
+    table = studies.table_of(study, {study.runs[0].id: {"status": "completed", "axis": None, "fit.spp": None}})
+    assert list(table["fit.spp"].isna()) == [True, False, False]
+    assert list(table["axis"].isna()) == [True, False, False] and table["axis"][1] == "fit.spp"
+    assert list(table["status"]) == ["completed", "completed", "pending"]
