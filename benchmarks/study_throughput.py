@@ -22,7 +22,6 @@ import platform
 import sys
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 from fitting import study as studies  # noqa: E402
+from fitting.study_worker import set_threads  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results"
 
@@ -89,7 +89,7 @@ def setup_alone(study_path: Path) -> dict:
 
     run = studies.load_study(study_path).runs[0]
     config = config_from_dict(run.data, base_dir=run.base_dir, path=run.source)
-    studies.set_threads(os.cpu_count() or 1)
+    set_threads(os.cpu_count() or 1)
     t0 = time.perf_counter()
     load_scene(config)
     t1 = time.perf_counter()

@@ -36,18 +36,16 @@ status and message. Ctrl-C interrupts the running fits (each saves its
 checkpoint) and writes the table; ``--resume`` keeps the finished runs, resumes
 the interrupted ones from their checkpoints and never repeats a finished one.
 Results: ``DIR/results.parquet`` and ``DIR/results.csv`` (one row per run),
-charts and ``DIR/index.html`` (``fitting/study_charts.py``).
+charts and ``DIR/index.html`` (``fitting/study_charts.py``). What runs in the workers is in
+``fitting/study_worker.py``; this module is the study file and the client. See docs/studies.md.
 """
 from __future__ import annotations
 
 import copy
-import ctypes
 import hashlib
 import itertools
 import json
-import math
 import os
-import socket
 import sys
 import threading
 import time
@@ -55,7 +53,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+# The worker side (fitting/study_worker.py); the client sends these functions to the workers.
+from .study_worker import check_access, host_census, run_one, stop_study
 
 #: Statuses of a run that count as finished: ``--resume`` never repeats them.
 FINISHED = ("completed", "diverged", "error", "timeout")
@@ -287,239 +286,6 @@ def _referenced_files(run: Run) -> list:
     return found
 
 
-# ---------------------------------------------------------------- one run, in a worker
-#: Worker-process state: the threads running fits (so that Ctrl-C and timeouts can interrupt them) and the
-#: studies told to stop (their queued runs then return at once).
-_RUNNING: dict = {}
-_STOPPED: set = set()
-_LOCK = threading.Lock()
-
-
-def _raise_in_thread(ident: int, exc=KeyboardInterrupt) -> None:
-    """Raise ``exc`` in another Python thread at its next bytecode (the fit then saves its checkpoint)."""
-    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(ident), ctypes.py_object(exc))
-
-
-def stop_study(token: str) -> int:
-    """On a worker: stop the study's queued runs and ask its running ones to stop; returns how many ran.
-
-    A fit stops at its next step (it then saves its checkpoint, as on Ctrl-C); the tutorial loop, which
-    has no checkpoint, is interrupted where it is.
-    """
-    with _LOCK:
-        _STOPPED.add(token)
-        running = [entry for (tok, _), entry in _RUNNING.items() if tok == token]
-        for entry in running:
-            _request_stop(entry)
-    return len(running)
-
-
-def _request_stop(entry: dict) -> None:
-    entry["stop"].set()
-    if not entry["cooperative"]:
-        _raise_in_thread(entry["thread"])
-
-
-def worker_name() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def set_threads(threads: int) -> int:
-    """Dr.Jit's thread count for this process (``import materials`` first: it picks a working libLLVM)."""
-    import materials  # noqa: F401
-    import drjit as dr
-
-    if dr.thread_count() != threads:
-        dr.set_thread_count(threads)
-    return dr.thread_count()
-
-
-def _summary(report: dict) -> dict:
-    """The table's per-run columns from a fit's report."""
-    row = {"status": report.get("status"), "message": report.get("message", ""),
-           "seconds": report.get("seconds"), "iterations": report.get("iterations")}
-    errors, starts = [], []
-    for name, entry in report.get("params", {}).items():
-        for key in ("rmse_seen", "rmse_identifiable", "seen_fraction"):
-            if key in entry:
-                row[f"{name}.{key}"] = entry[key]
-        best = entry.get("rmse_identifiable", entry.get("rmse_seen"))
-        if best is not None:
-            errors.append(best)
-            starts.append(entry.get("rmse_initial"))
-    psnrs = list(report.get("held_out_psnr", {}).values())
-    row["held_out_psnr"] = float(sum(psnrs) / len(psnrs)) if psnrs else None
-    # One error per run for the charts: the mean over the fitted parameters of each one's RMSE.
-    row["error"] = float(sum(errors) / len(errors)) if errors else None
-    row["error_initial"] = (float(sum(starts) / len(starts)) if starts and None not in starts else None)
-    return row
-
-
-def _baseline_report(config, method: dict, out: Path) -> dict:
-    """Run the tutorial loop and write a ``report.json`` with a fit's fields where they apply."""
-    import mitsuba as mi
-
-    from .baseline import baseline_fit
-    from .metrics import psnr
-    from .optimize import _write_json, write_map
-
-    seconds = config.fit.seconds or 30.0
-    result = baseline_fit(config, seconds, resolution=method["resolution"], lr=method["lr"], spp=config.fit.spp,
-                          max_steps=config.fit.iterations)
-    setup = result["setup"]
-    spp = max(4, min(config.target.spp, 32))
-    held = {}
-    for i, sensor in enumerate(setup.held_sensors):  # the scene holds the loop's last maps
-        image = np.asarray(mi.render(setup.scene, setup.params, sensor=sensor, spp=spp, seed=777 + i).numpy())
-        held[f"held_{i:03d}"] = psnr(image, setup.held_targets[i])
-    start = result["history"][0]["map_error"]
-    params = {}
-    for fp in setup.fitted:
-        entry = {"key": fp.key, "kind": fp.kind, "seen_fraction": fp.seen_fraction}
-        if fp.name in result["final"]:
-            entry["rmse_seen"] = result["final"][fp.name]
-            entry["rmse_initial"] = start.get(fp.name)
-        if fp.name in result["rmse_resolved"]:
-            entry["rmse_resolved"] = result["rmse_resolved"][fp.name]
-        params[fp.name] = entry
-        write_map(out / "maps", fp.name, np.asarray(result["maps"][fp.name]))
-    finite = all(math.isfinite(e["rmse_seen"]) for e in params.values() if "rmse_seen" in e)
-    report = {"status": "completed" if finite else "diverged",
-              "message": "" if finite else "the tutorial loop ended with a non-finite map error",
-              "final": True, "method": "baseline", "seconds": result["seconds"], "iterations": result["steps"],
-              "held_out_psnr": held, "params": params, "views": len(setup.sensors),
-              "held_out_views": len(setup.held_sensors),
-              "history": [h for k, h in enumerate(result["history"]) if k % max(1, len(result["history"]) // 300) == 0]}
-    _write_json(out / "report.json", report)
-    return report
-
-
-def run_one(run: dict, out_root: str, token: str, threads, timeout: float | None = None) -> dict:
-    """Run one fit (or the tutorial loop) into ``out_root/runs/<id>/``; return its table row.
-
-    Called in a worker process. ``threads``: Dr.Jit's thread count, or a {worker address: count} map.
-    Never raises for a failed fit: the row records the status and message; the same row is kept in
-    ``runs/<id>/row.json`` so that ``--resume`` can skip it.
-    """
-    started = time.time()
-    out = Path(out_root) / "runs" / run["id"]
-    out.mkdir(parents=True, exist_ok=True)
-    row = {"id": run["id"], "method": run["method"], "seed": run["seed"], **run["axes"], "axis": run["varied"],
-           "worker": worker_name(), "started": started}
-    history_file = out / "attempts.json"
-    attempts = json.loads(history_file.read_text()) if history_file.exists() else []
-    if token in _STOPPED:  # the study was stopped before this run began
-        return {**row, "status": "interrupted", "message": "not started (the study was stopped)",
-                "attempts": len(attempts)}
-    resume = (out / "checkpoint" / "state.json").exists() and run["baseline"] is None
-    attempts.append({"worker": row["worker"], "started": started, "resumed": resume})
-    history_file.write_text(json.dumps(attempts))
-    row.update(attempts=len(attempts), resumed=resume)
-    if isinstance(threads, dict):
-        threads = _threads_here(threads)
-    row["threads"] = set_threads(int(threads))
-    (out / "run.json").write_text(json.dumps({"id": run["id"], "method": run["method"], "seed": run["seed"],
-                                              "axes": run["axes"], "base": run["source"], "baseline": run["baseline"],
-                                              "config": run["data"]}, indent=1, default=str))
-    key = (token, run["id"])
-    stop = threading.Event()
-    entry = {"thread": threading.get_ident(), "stop": stop, "cooperative": run["baseline"] is None and _FIT_HAS_HOOK}
-    timer, timed_out = None, threading.Event()
-    if timeout:
-        def on_timeout():
-            with _LOCK:
-                if key in _RUNNING:
-                    timed_out.set()
-                    _request_stop(entry)
-        timer = threading.Timer(timeout, on_timeout)
-        timer.daemon = True
-    try:
-        with _LOCK:
-            _RUNNING[key] = entry
-        if timer is not None:
-            timer.start()
-        report = _execute(run, out, resume, stop)
-        row.update(_summary(report))
-    except KeyboardInterrupt:
-        row.update(status="interrupted", message="interrupted before the first step")
-    except Exception as error:  # noqa: BLE001  (failures are data: record it, let the others finish)
-        message = " ".join(str(error).split()) or type(error).__name__
-        # An interruption that landed inside Dr.Jit comes back wrapped in its RuntimeError.
-        status = "interrupted" if stop.is_set() else "error"
-        row.update(status=status, message=f"{type(error).__name__}: {message}")
-    finally:
-        if timer is not None:
-            timer.cancel()
-        with _LOCK:
-            _RUNNING.pop(key, None)
-    if timed_out.is_set() and row["status"] == "interrupted":
-        row.update(status="timeout", message=f"stopped after the run's {timeout:g} s timeout "
-                                               f"({row.get('message', '')})")
-    row["wall_seconds"] = time.time() - started
-    (out / "row.json").write_text(json.dumps(row, default=str))
-    return row
-
-
-def _fit_has_hook() -> bool:
-    import inspect
-
-    from .optimize import fit
-
-    return "grad_hook" in inspect.signature(fit).parameters
-
-
-#: Whether ``fit`` takes a per-step hook: then a stop request is honoured at the next step, where the fit
-#: saves its checkpoint; otherwise it is raised in the fit's thread.
-_FIT_HAS_HOOK = _fit_has_hook()
-
-
-def _execute(run: dict, out: Path, resume: bool, stop: threading.Event) -> dict:
-    """The fit itself; its report dict."""
-    from .config import config_from_dict
-    from .optimize import fit
-
-    config = config_from_dict(copy.deepcopy(run["data"]), base_dir=run["base_dir"], path=run["source"])
-    if run["baseline"] is not None:
-        return _baseline_report(config, run["baseline"], out)
-    if not _FIT_HAS_HOOK:
-        return fit(config, out, resume=resume).report
-
-    def stop_at_step(step, grads):
-        if stop.is_set():
-            raise KeyboardInterrupt  # the fit's own Ctrl-C path: checkpoint, status "interrupted"
-        return grads
-
-    return fit(config, out, resume=resume, grad_hook=stop_at_step).report
-
-
-def _threads_here(threads_by_worker: dict) -> int:
-    """This worker's share of its host's cores (from the client's census), 1 for a worker that joined later."""
-    try:
-        from distributed import get_worker
-
-        return int(threads_by_worker.get(get_worker().address, 1))
-    except (ImportError, ValueError):
-        return 1
-
-
-def check_access(files: list, out_root: str) -> list:
-    """On a worker: the problems it has with the study's files (unreadable) and output folder (unwritable)."""
-    problems = [f"cannot read {f}" for f in files if not os.access(f, os.R_OK)]
-    try:
-        Path(out_root, "runs").mkdir(parents=True, exist_ok=True)
-        probe = Path(out_root, "runs", f".probe-{os.getpid()}")
-        probe.write_text("")
-        probe.unlink()
-    except OSError as error:
-        problems.append(f"cannot write {out_root} ({error.strerror or error})")
-    return problems
-
-
-def host_census() -> dict:
-    """On a worker: its host name and core count (for the thread share)."""
-    return {"host": socket.gethostname(), "cores": os.cpu_count() or 1}
-
-
 # ---------------------------------------------------------------- the client side
 def default_workers(cores: int | None = None, memory: float | None = None) -> int:
     """One single-threaded worker per core, as many as memory allows (independent fits at one thread each
@@ -554,7 +320,7 @@ def start_local_cluster(workers: int):
     try:
         # Children inherit the ignored SIGINT, so a Ctrl-C reaches the client alone, which then stops each
         # fit so that it saves its checkpoint.
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                             silence_logs=logging.ERROR, env=env, memory_limit=0)
     finally:
         if previous is not None:
@@ -617,7 +383,7 @@ def run_study(study_path, out_dir, scheduler: str | None = None, workers: int | 
     ``on_result(row)``: called on the client after each run (a test may raise KeyboardInterrupt there to
     stand for Ctrl-C). Raises ``StudyError`` for a mistake in the study or its set-up.
     """
-    from distributed import Client, as_completed
+    from distributed import Client
 
     study = load_study(study_path)
     out = Path(out_dir).resolve()
@@ -646,8 +412,7 @@ def run_study(study_path, out_dir, scheduler: str | None = None, workers: int | 
                 cluster = start_local_cluster(workers or min(default_workers(), len(todo)))
                 client = Client(cluster)
             try:
-                interrupted = _run_on(client, study, out, todo, token, rows, progress, on_result,
-                                      local_workers=None if scheduler else (workers or None))
+                interrupted = _run_on(client, study, out, todo, token, rows, progress, on_result)
             finally:
                 client.close()
     finally:
@@ -663,7 +428,7 @@ def run_study(study_path, out_dir, scheduler: str | None = None, workers: int | 
     return StudyOutcome(table=table, interrupted=interrupted, out_dir=out, counts=counts)
 
 
-def _run_on(client, study, out, todo, token, rows, progress, on_result, local_workers) -> bool:
+def _run_on(client, study, out, todo, token, rows, progress, on_result) -> bool:
     """Submit the runs, collect rows as they come; on Ctrl-C stop the workers' fits cleanly. True if stopped."""
     from distributed import as_completed, wait
 
@@ -795,6 +560,10 @@ def run_study_command(study_path, out_dir, scheduler=None, workers=None, resume=
     if workers is not None and workers < 1:
         print("pbrfit: error: --workers must be at least 1", file=sys.stderr)
         return 2
+    if workers is not None and scheduler:
+        print("pbrfit: error: --workers sizes the local cluster; with --scheduler the cluster's own workers run "
+              "the study", file=sys.stderr)
+        return 2
     try:
         outcome = run_study(study_path, out_dir, scheduler=scheduler, workers=workers, resume=resume)
     except (StudyError, ConfigError) as error:
@@ -810,5 +579,5 @@ def run_study_command(study_path, out_dir, scheduler=None, workers=None, resume=
     return 0
 
 
-__all__ = ["load_study", "run_study", "run_study_command", "run_one", "Study", "Run", "StudyError",
+__all__ = ["load_study", "run_study", "run_study_command", "run_one", "check_access", "Study", "Run", "StudyError",
            "StudyOutcome", "default_workers", "start_local_cluster", "table_of", "FINISHED"]

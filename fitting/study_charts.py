@@ -22,6 +22,8 @@ BEST_FACTOR = 2.0
 
 def failures(table, axes: list):
     """A copy of ``table`` with a ``failure`` column: "" for a sound run, else the reason."""
+    import pandas as pd
+
     frame = table.copy()
     error = frame["error"] if "error" in frame.columns else np.full(len(frame), np.nan)
     start = frame["error_initial"] if "error_initial" in frame.columns else np.full(len(frame), np.nan)
@@ -30,7 +32,9 @@ def failures(table, axes: list):
     setting = [c for c in axes + ["seed"] if c in frame.columns]
     finished = ~frame["status"].isin(UNFINISHED)
     sound = finished & (frame["status"] == "completed") & np.isfinite(frame["error"])
-    keys = frame[setting].astype(str).agg("|".join, axis=1) if setting else frame["status"].map(lambda _: "")
+    # One text key per setting; an axis a run does not vary (design = "axes") is empty, the same for all.
+    keys = pd.Series(["|".join(str(v) for v in values) for values in frame[setting].itertuples(index=False)]
+                     if setting else [""] * len(frame), index=frame.index)
     best = frame["error"].where(sound).groupby(keys).transform("min")
     reasons = []
     for i in range(len(frame)):
@@ -126,33 +130,45 @@ def _ordered(series) -> list:
     return seen
 
 
-def stability_chart(rows: list, axes: list, path: Path) -> None:
-    """For each axis: median error (top) and failure rate (bottom) against its values, one line per method."""
+def stability_chart(rows: list, axes: list, path: Path, per_row: int = 5) -> None:
+    """For each axis: median error (upper panel) and failure rate (lower) against its values, a line per method.
+
+    The axes wrap after ``per_row`` columns, each one a pair of panels.
+    """
     plt = _plt()
     axes = [a for a in axes if any(r["axis"] == a for r in rows)] or ["(none)"]
-    fig, grid = plt.subplots(2, len(axes), figsize=(3.2 * len(axes), 5.2), squeeze=False)
+    columns = min(per_row, len(axes))
+    bands = -(-len(axes) // columns)
+    fig, grid = plt.subplots(2 * bands, columns, figsize=(3.2 * columns, 5.0 * bands), squeeze=False)
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    for j, axis in enumerate(axes):
+    for j in range(bands * columns):
+        top, bottom = grid[2 * (j // columns), j % columns], grid[2 * (j // columns) + 1, j % columns]
+        if j >= len(axes):
+            top.axis("off")
+            bottom.axis("off")
+            continue
+        axis = axes[j]
         values = list(dict.fromkeys(r["value"] for r in rows if r["axis"] == axis))
         for k, method in enumerate(methods):
             mine = {r["value"]: r for r in rows if r["axis"] == axis and r["method"] == method}
             x = [i for i, v in enumerate(values) if v in mine]
-            grid[0, j].plot(x, [mine[values[i]]["median_error"] for i in x], "o-", color=f"C{k}", label=method)
-            grid[1, j].plot(x, [mine[values[i]]["failure_rate"] for i in x], "s--", color=f"C{k}")
-        for r in range(2):
-            grid[r, j].set_xticks(range(len(values)))
-            grid[r, j].set_xticklabels([_short(v) for v in values], rotation=30, fontsize=7, ha="right")
-            grid[r, j].grid(alpha=0.3)
-        grid[0, j].set_title(axis, fontsize=8)
-        grid[1, j].set_ylim(-0.05, 1.05)
+            top.plot(x, [mine[values[i]]["median_error"] for i in x], "o-", color=f"C{k}", label=method)
+            bottom.plot(x, [mine[values[i]]["failure_rate"] for i in x], "s--", color=f"C{k}")
+        for panel in (top, bottom):
+            panel.set_xticks(range(len(values)))
+            panel.set_xticklabels([_short(v) for v in values], rotation=30, fontsize=7, ha="right")
+            panel.grid(alpha=0.3)
+        top.set_title(axis, fontsize=8)
+        bottom.set_ylim(-0.05, 1.05)
         if any(r["median_error"] > 0 for r in rows if r["axis"] == axis):
-            grid[0, j].set_yscale("log")
-    grid[0, 0].set_ylabel("median map error")
-    grid[1, 0].set_ylabel("failure rate")
+            top.set_yscale("log")
+        if j % columns == 0:
+            top.set_ylabel("median map error")
+            bottom.set_ylabel("failure rate")
     if grid[0, 0].get_legend_handles_labels()[0]:
         grid[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 

@@ -114,6 +114,10 @@ def test_failure_rules_and_the_pareto_front():
     got = [None if pd.isna(f) else f for f in failures(table, ["x"])["failure"]]
     assert got == ["", "over 2x the best", "above its start", "diverged", "non-finite", None]
     assert pareto_front([1, 2, 3, 4], [0.5, 0.6, 0.2, 0.2]) == [0, 2]
+    # Under design = "axes" a run leaves the other axes empty: those settings still group.
+    table["y"] = [None, None, 0.5, 0.5, None, None]
+    got = [None if pd.isna(f) else f for f in failures(table, ["x", "y"])["failure"]]
+    assert got == ["", "over 2x the best", "above its start", "diverged", "non-finite", None]
 
 
 def test_a_worker_that_cannot_see_the_files_is_told_so(tmp_path):
@@ -240,3 +244,14 @@ def test_a_cell_that_is_the_base_point_is_the_same_run(tmp_path):
     assert list(table["fit.spp"].isna()) == [True, False, False]
     assert list(table["axis"].isna()) == [True, False, False] and table["axis"][1] == "fit.spp"
     assert list(table["status"]) == ["completed", "completed", "pending"]
+
+
+@pytest.mark.parametrize("extra, message", [(["--workers", "0"], "at least 1"),
+                                            (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler")])
+def test_command_line_mistakes_are_one_line(tmp_path, capsys, extra, message):
+    from fitting.cli import main
+
+    path = write_study(tmp_path, FOUR_RUNS)
+    assert main(["study", str(path), "--out", str(tmp_path / "out"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("pbrfit: error: ") and message in err and "\n" not in err, err
