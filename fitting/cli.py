@@ -5,6 +5,7 @@
     pbrfit presets
     pbrfit demo --out DIR
     pbrfit fit CONFIG.toml --out DIR [--resume | --overwrite]
+    pbrfit study STUDY.toml --out DIR [--scheduler ADDRESS] [--workers N] [--resume]
 
 User mistakes (a missing or unreadable file, an unknown preset, a bad size)
 print one line, ``pbrfit: error: ...``, and exit with status 2; nothing is
@@ -66,6 +67,14 @@ def _parser() -> argparse.ArgumentParser:
     again = fit.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     again.add_argument("--overwrite", action="store_true", help="start again in an --out that holds another fit")
+
+    study = commands.add_parser("study", help="many fits (grid x methods x seeds) on a Dask cluster, with charts")
+    study.add_argument("study", type=Path, help="the study file (TOML, see docs/studies.md)")
+    study.add_argument("--out", type=Path, required=True)
+    study.add_argument("--scheduler", help="an existing Dask scheduler, e.g. tcp://HOST:8786 (default: a local "
+                       "cluster sized to this machine)")
+    study.add_argument("--workers", type=int, help="worker processes of the local cluster")
+    study.add_argument("--resume", action="store_true", help="keep the finished runs, resume the interrupted ones")
     return parser
 
 
@@ -206,9 +215,17 @@ def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool 
     return 0
 
 
+def _study_command(args) -> int:
+    from .study import run_study_command
+
+    return run_study_command(args.study, args.out, scheduler=args.scheduler, workers=args.workers,
+                             resume=args.resume)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    handlers = {"render": _render_command, "presets": _presets_command, "demo": _demo_command, "fit": _fit_command}
+    handlers = {"render": _render_command, "presets": _presets_command, "demo": _demo_command, "fit": _fit_command,
+                "study": _study_command}
     try:
         # Imported here so that `pbrfit --help` is instant and bootstrap errors are reported as one line.
         import materials  # noqa: F401
