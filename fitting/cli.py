@@ -208,6 +208,8 @@ def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool 
     if result.status in ("diverged", "failed"):
         print(f"pbrfit: error: {result.message}", file=sys.stderr)
         return 1
+    for line in result.report.get("warnings") or []:
+        print(f"pbrfit: warning: {line}", file=sys.stderr)
     errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"
                      for n, p in result.report["params"].items() if p.get("rmse_seen") is not None)
     print(f"pbrfit: done in {result.report['seconds']:.1f} s, {result.report['iterations']} steps"

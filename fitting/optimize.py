@@ -42,10 +42,12 @@ from .config import FitConfig, to_dict
 from .latents import Latents
 from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
-                      write_side_by_side, write_truth_and_error)
+                      write_side_by_side, write_truth_and_error, write_uncertainty)
 from .params import file_name
 from .problem import Problem
 from .resample import level_for
+from .select import select_models
+from .uncertainty import summarise, texel_uncertainty, warning_for
 from .state import CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, write_checkpoint
 from .step import ViewLoss, render_loss, step_views
 
@@ -106,6 +108,8 @@ class FitRun:
         self.grad_hook = grad_hook
         self.best = None
         self.view_loss = ViewLoss(problem, self.loss_fn, self.settings.spp, frozen=FROZEN)
+        #: Filled by ``analyse``: the chosen answers, their sigma, the selection's evidence.
+        self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
 
     # -------------------------------------------------------------- start / restore
     def start(self):
@@ -142,7 +146,32 @@ class FitRun:
         return self.state.step >= s.iterations or bool(s.seconds and self.state.elapsed >= s.seconds)
 
     def answers(self) -> dict:
+        if self.final is not None:
+            return dict(self.final)
         return {key: self.latents.estimate(key) for key in self.latents.fitted}
+
+    def analyse(self):
+        """After the last step: every texel's uncertainty, then the simplest model the views support
+        (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
+        t0 = time.perf_counter()
+        estimates = self.answers()
+        spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
+        found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
+                                  spread=spread)
+        chosen, selection = select_models(self.problem, estimates, found.sigma, max(16, 4 * self.settings.spp),
+                                          found.constant_sigma)
+        self.sigma = {}
+        for fp in self.problem.fitted:
+            sigma = np.asarray(found.sigma[fp.key], np.float64)
+            model = selection[fp.name]["model"]
+            if model == "held":
+                sigma = np.full_like(sigma, (fp.mapping.hi - fp.mapping.lo) / math.sqrt(12.0))
+            elif model == "constant" and fp.kind == "map":
+                sigma = np.broadcast_to(found.constant_sigma[fp.key], sigma.shape).copy()
+            self.sigma[fp.key] = sigma
+        self.final, self.selection = chosen, selection
+        self.noise_variance = found.noise_variance
+        self.analysis_seconds = time.perf_counter() - t0
 
     def step(self):
         """One step; raises ``_Stop`` when a guard ends the fit."""
@@ -226,6 +255,7 @@ class FitRun:
     # -------------------------------------------------------------- the report
     def report(self, status: str, message: str, final: bool, held_psnr: dict, config_print: dict) -> dict:
         state, answers = self.state, self.answers()
+        warnings = []
         errors = self.problem.map_errors(answers)
         resolved = self.problem.map_errors(answers, resolved=True)
         per = {}
@@ -243,12 +273,19 @@ class FitRun:
                 entry["rmse_initial"] = state.initial_error.get(fp.name)
             if fp.name in resolved:
                 entry.update(rmse_resolved=resolved[fp.name], resolved_fraction=fp.resolved_fraction)
+            if fp.key in self.sigma:
+                entry.update(summarise(self.problem, fp, answers[fp.key], self.sigma[fp.key]))
+                entry.update(self.selection.get(fp.name, {}))
+                warning = warning_for(fp, entry)
+                if warning:
+                    warnings.append(warning)
             per[fp.name] = entry
         return {"status": status, "message": message, "final": final, "seconds": state.elapsed,
                 "iterations": state.step, "skipped_steps": state.skipped, "skipped_at": state.skipped_at,
                 "lr_scale": state.lr_scale, "best_step": state.best_step, "views": len(self.problem.sensors),
                 "held_out_views": len(self.problem.held_sensors), "held_out_psnr": held_psnr, "params": per,
-                "level_changes": state.level_changes, "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
+                "level_changes": state.level_changes, "warnings": warnings,
+                "analysis_seconds": self.analysis_seconds, "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
                 "config": config_print, "history": state.history}
 
 
@@ -306,7 +343,8 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
             run.keep_best()
         with _deferred_interrupt():  # a second Ctrl-C must not tear the final checkpoint and report
             report = writer.finish(run, status, message)
-    return FitResult(status, message, {fp.name: run.latents.estimate(fp.key) for fp in run.problem.fitted},
+    answers = run.answers()
+    return FitResult(status, message, {fp.name: answers[fp.key] for fp in run.problem.fitted},
                      report, folder.path if folder else None, run.problem.fitted)
 
 
@@ -423,6 +461,8 @@ class _Writer:
             if np.all(np.isfinite(answers[fp.key])):
                 write_map(self.out / "maps", fp, answers[fp.key])
                 write_truth_and_error(self.out, fp, answers[fp.key])
+            if fp.key in run.sigma:
+                write_uncertainty(self.out / "uncertainty", fp, run.sigma[fp.key])
         write_coverage(self.out, run.problem.fitted)
         write_json(self.out / "report.json", report)
         loss_chart(self.out / "loss.png", run.state.history, run.state.level_changes,
@@ -439,7 +479,7 @@ class _Writer:
         from scenes.errors import AssetError
 
         answers = {fp.key: (answer if fp.kind == "map" else answer.ravel()[0] if answer.size == 1 else answer)
-                   for fp, answer in ((fp, run.latents.estimate(fp.key)) for fp in run.problem.fitted)}
+                   for fp, answer in ((fp, run.answers()[fp.key]) for fp in run.problem.fitted)}
         try:
             path = export_fitted_gltf(config.resolve_path(config.scene.gltf), self.out / "fitted.glb", answers,
                                       config.scene.options)
@@ -450,6 +490,7 @@ class _Writer:
     def finish(self, run: FitRun, status: str, message: str) -> dict:
         held_psnr = {}
         if status != "interrupted":
+            run.analyse()
             run.problem.put_physical(run.answers())
             spp = max(4, min(run.problem.config.target.spp, 32))
             for i, sensor in enumerate(run.problem.held_sensors):

@@ -192,6 +192,20 @@ def write_map(folder: Path, fp, physical: np.ndarray):
         write_data_png_atomic(folder / f"{base}.png", png[..., 0] if png.shape[2] == 1 else png)
 
 
+def write_uncertainty(folder: Path, fp, sigma: np.ndarray):
+    """``uncertainty/<name>.exr``: sigma in the parameter's own units on the map's grid; the PNG shows it against
+    the prior's spread (white: the views say nothing)."""
+    array = np.asarray(sigma, np.float32)
+    if array.ndim == 1:
+        array = np.broadcast_to(array, (4, 4, array.size)).copy()
+    if array.ndim == 2:
+        array = array[..., None]
+    base = file_name(fp.name)
+    write_image_atomic(folder / f"{base}.exr", array)
+    prior = (fp.mapping.hi - fp.mapping.lo) / math.sqrt(12.0)
+    write_data_png_atomic(folder / f"{base}.png", np.clip(array.max(axis=-1) / prior, 0, 1))
+
+
 def write_coverage(out: Path, fitted):
     first = True
     for fp in fitted:
@@ -275,12 +289,15 @@ def _figure_rows(report: dict) -> list[tuple[str, str]]:
     rows = [("status", report.get("status", "?")), ("message", report.get("message") or ""),
             ("steps", str(report.get("iterations"))), ("seconds (steps)", f"{report.get('seconds') or 0:.1f}")]
     for name, p in (report.get("params") or {}).items():
-        for field_name in ("rmse_seen", "rmse_initial", "rmse_resolved", "seen_fraction", "value"):
+        for field_name in ("model", "rmse_seen", "rmse_initial", "rmse_resolved", "rmse_identifiable",
+                           "identifiable_fraction", "calibration", "seen_fraction", "value"):
             value = p.get(field_name)
             if value is None:
                 continue
             text = f"{value:.4f}" if isinstance(value, float) else json.dumps(value)
             rows.append((f"{name}: {field_name}", text))
+    for line in report.get("warnings") or []:
+        rows.append(("warning", line))
     for view, db in (report.get("held_out_psnr") or {}).items():
         rows.append((f"held-out PSNR {view} (dB)", "?" if db is None else f"{db:.2f}"))
     return rows
@@ -319,7 +336,7 @@ def write_index(out: Path, report: dict):
         figure(f"maps/{base}.png", f"{name}: fitted", 220)
         figure(f"truth/{base}.png", f"{name}: truth", 220)
         figure(f"error/{base}.png", f"{name}: |error| x 4 (seen texels)", 220)
-        figure(f"uncertainty/{base}.png", f"{name}: uncertainty", 220)
+        figure(f"uncertainty/{base}.png", f"{name}: sigma / prior spread (white: unknown)", 220)
     parts.append("<h2>Renders (target | fit | 4x difference)</h2>")
     for png in sorted((out / "renders").glob("view_*.png")) if (out / "renders").is_dir() else []:
         figure(f"renders/{png.name}", png.stem)

@@ -48,7 +48,9 @@ IDENTIFIABLE_SIGMA = 0.05
 
 @dataclass
 class Uncertainty:
-    sigma: dict  # key -> sigma (physical units), shaped like the answer
+    sigma: dict  # key -> sigma (physical units), shaped like the answer: everything the answer may be off by
+    posterior: dict  # key -> the statistical part alone (variance): what the views and the prior determine
+    constant_sigma: dict  # key -> (C,): sigma of one value per channel for the whole parameter (its own curvature)
     noise_variance: float  # s², per pixel channel
     seconds: float
 
@@ -76,6 +78,47 @@ def _grad_of(fp, leaf, shape) -> np.ndarray:
     return g.reshape(shape)
 
 
+def _widths(problem, leaves) -> dict:
+    return {fp.key: int(leaves[fp.key].shape[1]) for fp in problem.fitted
+            if fp.kind == "map" and isinstance(leaves[fp.key], mi.TensorXf)}
+
+
+def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvature_c, gradient_c):
+    """Forward-mode derivatives of one view for each parameter moved as a whole, channel by channel: the tangent
+    images of two independent renders give ``sum_p J_p²`` (their product) and, with two independent residuals,
+    two estimates of the gradient ``sum_p r_p J_p`` (exact directions, no random probes: measured, the probes
+    left a scalar's curvature negative in 2 of 6 seeds, which read as "no evidence")."""
+    for fp in problem.fitted:
+        leaf = leaves[fp.key]
+        for c in range(fp.channels):
+            tangents = []
+            for half in range(2):
+                if isinstance(leaf, mi.TensorXf):
+                    direction = np.zeros(tuple(leaf.shape), np.float32)
+                    direction[..., c] = 1.0
+                    tangent = mi.TensorXf(direction)
+                elif isinstance(leaf, mi.Color3f):
+                    tangent = mi.Color3f(*[1.0 if i == c else 0.0 for i in range(3)])
+                else:
+                    tangent = mi.Float(1.0)
+                s = 70_000 + 37 * view + 5 * c + 2 * half
+                # A fresh leaf in the scene, its tangent pushed into the scene's own variables (a texture keeps
+                # derived copies) *before* the render, as Mitsuba's forward mode needs.
+                fresh = type(leaf)(dr.detach(leaf))
+                dr.enable_grad(fresh)
+                problem.put({fp.key: fresh}, _widths(problem, leaves))
+                dr.set_grad(fresh, tangent)
+                dr.enqueue(dr.ADMode.Forward, fresh)
+                dr.traverse(dr.ADMode.Forward, dr.ADFlag.ClearEdges)
+                image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s, seed_grad=s + 1)
+                dr.forward_to(image)
+                tangents.append(np.asarray(dr.grad(image).numpy(), np.float64))
+            problem.put({fp.key: leaf}, _widths(problem, leaves))
+            curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
+            for half in range(2):
+                gradient_c[fp.key][half, c] += float(np.sum(residuals[half] * tangents[half]))
+
+
 def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
                       spread: dict | None = None) -> Uncertainty:
     """Sigma of every fitted texel around ``answers`` {key: physical array}; see the module docstring.
@@ -88,27 +131,37 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     rng = np.random.default_rng([seed, 7717])
     shapes = {fp.key: np.shape(answers[fp.key]) for fp in problem.fitted}
     curvature = {key: np.zeros(shape) for key, shape in shapes.items()}
-    residual, count = 0.0, 0
+    channels = {fp.key: fp.channels for fp in problem.fitted}
+    # The same for one value per channel moving every texel at once (a constant model's own curvature: its
+    # derivative is the sum of the texels', summed *before* the product, so no texel's noise adds up).
+    curvature_c = {key: np.zeros(channels[key]) for key in shapes}
+    gradient_c = {key: np.zeros((2, channels[key])) for key in shapes}
+    residual, render_noise, count = 0.0, 0.0, 0
     leaves = _leaves(problem, answers)
     # Two independent estimates of the residual's gradient J^T r, summed over the views (see ``offset``).
     gradient = [{key: np.zeros(shape) for key, shape in shapes.items()} for _ in range(GRADIENT_ESTIMATES)]
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
+        renders = []
         for half in range(GRADIENT_ESTIMATES):
             s = 40_000 + 31 * v + 2 * half
             image = mi.render(problem.scene, problem.params, sensor=sensor, spp=4 * spp, seed=s, seed_grad=s + 1)
             r = image - target
             dr.backward(0.5 * dr.sum(dr.square(r).array))
             r = np.asarray(dr.detach(r).numpy(), np.float64)
+            renders.append(r)
             residual += float(np.sum(r * r))
             count += r.size
             for fp in problem.fitted:
                 gradient[half][fp.key] += _grad_of(fp, leaves[fp.key], shapes[fp.key])
             for leaf in leaves.values():
                 dr.clear_grad(leaf)
+        # The evaluation's own render noise is in those residuals but not in the targets' relation to the
+        # answer: take it out (half the mean squared difference of two independent renders).
+        render_noise += 0.5 * float(np.sum((renders[0] - renders[1]) ** 2)) * GRADIENT_ESTIMATES
+        _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c)
         for k in range(probes):
             z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
-            products = None
             grads = []
             for half in range(2):  # two independent adjoint estimates of J^T z
                 s = 1000 + 97 * v + 13 * k
@@ -120,12 +173,15 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                     dr.clear_grad(leaf)
             for key in curvature:
                 curvature[key] += grads[0][key] * grads[1][key] / probes
-    noise = max(residual / max(count, 1), 1e-12)
-    sigma = {}
+    total = residual / max(count, 1)
+    # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
+    noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
+    sigma, posteriors, constant = {}, {}, {}
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
         posterior = 1.0 / (jtj / noise + 12.0 / span ** 2)
+        posteriors[fp.key] = posterior
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
@@ -137,7 +193,17 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if spread and spread.get(fp.key) is not None:
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
         sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
-    return Uncertainty(sigma, noise, time.perf_counter() - t0)
+        jtj_c = np.maximum(curvature_c[fp.key], 0.0)
+        step2_c = np.maximum(gradient_c[fp.key][0] * gradient_c[fp.key][1], 0.0) / np.maximum(jtj_c, 1e-30) ** 2
+        wander_c = 0.0
+        if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
+            wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
+        constant[fp.key] = np.sqrt(np.minimum(1.0 / (jtj_c / noise + 12.0 / span ** 2) + np.maximum(step2_c, wander_c),
+                                              span ** 2 / 12.0))
+        if fp.kind == "constant":  # one value: its exact direction beats the random probes
+            sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
+            posteriors[fp.key] = 1.0 / (jtj_c / noise + 12.0 / span ** 2)
+    return Uncertainty(sigma, posteriors, constant, noise, time.perf_counter() - t0)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
