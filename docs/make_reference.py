@@ -32,10 +32,13 @@ def presets_markdown() -> str:
     parts = ["# Presets\n",
              "Generated from `scenes/presets/` by `docs/make_reference.py`; do not edit by hand.\n",
              "`scenes.preset(name, **options)` returns a Mitsuba scene dict; `pbrfit render NAME` renders it. "
-             "Every preset runs with no asset on disk; image options take a file path (or an array).\n"]
+             "Every preset runs with no asset on disk; image options take a file path (or an array).\n",
+             "Each option lists its default and what it accepts (`scenes/presets/options.py`); anything else, "
+             "NaN and infinity included, is refused in one line naming the option before the scene is built "
+             "(see `docs/reliability.md`). Sizes and counts are bounded so that a render fits in memory.\n"]
     for entry in PRESETS.values():
         doc = inspect.getdoc(entry.build) or ""
-        options = "\n".join(f"- `{k}` = `{v!r}`" for k, v in entry.options.items())
+        options = "\n".join(f"- `{k}` = `{v!r}`: {entry.rules[k].describe()}" for k, v in entry.options.items())
         parts.append(f"## `{entry.name}` ({entry.course})\n\n{doc}\n\nOptions:\n\n{options}\n")
     return "\n".join(parts)
 

@@ -6,14 +6,17 @@
     pbrfit demo --out DIR
     pbrfit fit CONFIG.toml --out DIR [--resume]
 
-User mistakes (a missing or unreadable file, an unknown preset, a bad size)
-print one line, ``pbrfit: error: ...``, and exit with status 2; nothing is
-left half-written.
+User mistakes (a missing or unreadable file, an unknown preset, a bad size,
+an option out of range, an output that cannot be written) print one line,
+``pbrfit: error: ...``, and exit with status 2; nothing is left half-written.
+``docs/reliability.md`` lists the limits and the messages.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 # Flags that feed a preset option, and the option names they may go to (first match wins).
@@ -33,9 +36,16 @@ class UserError(Exception):
     """A mistake in the command line or its files; printed as one line."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose mistakes are one ``pbrfit: error:`` line, raised so that ``main()`` returns 2 in-process."""
+
+    def error(self, message):
+        raise UserError(message.removeprefix("argument "))
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pbrfit", description="Differentiable rendering of the course's materials, "
-                                     "and inverse material fitting (Mitsuba 3 + Dr.Jit).")
+    parser = _Parser(prog="pbrfit", description="Differentiable rendering of the course's materials, "
+                     "and inverse material fitting (Mitsuba 3 + Dr.Jit).")
     commands = parser.add_subparsers(dest="command", required=True)
 
     render = commands.add_parser("render", help="render a preset or a glTF model to PNG (sRGB) or EXR (linear HDR)")
@@ -45,10 +55,10 @@ def _parser() -> argparse.ArgumentParser:
         render.add_argument(f"--{flag}", type=Path, help=f"{flag} image (or folder) for the preset")
     render.add_argument("--env", type=Path, help="environment image (equirectangular) or cube-map folder")
     render.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="any other preset option (numbers, true/false, or text)")
-    render.add_argument("--spp", type=int, help="samples per pixel")
-    render.add_argument("--size", help="image size WIDTHxHEIGHT, e.g. 512x512")
-    render.add_argument("--seed", type=int, default=0)
+                        help="any other preset option (numbers, x,y,z, true/false, none, or text)")
+    render.add_argument("--spp", type=int, help="samples per pixel, 1 to 65536")
+    render.add_argument("--size", help="image size WIDTHxHEIGHT, e.g. 512x512 (at most 4096x4096 pixels)")
+    render.add_argument("--seed", type=int, default=0, help="sampler seed, 0 to 2**32 - 1")
     render.add_argument("--out", type=Path, required=True, help="output .png (tonemapped sRGB) or .exr (linear)")
 
     commands.add_parser("presets", help="list the presets and their options")
@@ -66,9 +76,16 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _parse_value(text: str):
+    """A ``--set`` value: true/false, none, an int, a float, numbers separated by commas, or else text.
+
+    Nothing is judged here: each preset option's rule (``scenes.presets.options``) refuses what it cannot
+    take, NaN and infinity included, naming the option.
+    """
     lowered = text.lower()
     if lowered in ("true", "false"):
         return lowered == "true"
+    if lowered == "none":
+        return None
     for cast in (int, float):
         try:
             return cast(text)
@@ -82,18 +99,78 @@ def _parse_value(text: str):
 
 
 def _check_output(path: Path) -> None:
-    if path.suffix.lower() not in (".png", ".exr", ".jpg", ".jpeg"):
+    """Refuse an output that could not be written, before the render spends its time."""
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        # Renders are references and fit targets: JPEG's lossy 8x8 blocks would become part of the picture.
+        raise UserError(f"{path}: JPEG output is not written (lossy); the output must end in .png (sRGB) "
+                        "or .exr (linear HDR)")
+    if suffix not in (".png", ".exr"):
         raise UserError(f"{path}: the output must end in .png (sRGB) or .exr (linear HDR)")
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; name the image file to write, e.g. {path / ('render' + suffix)}")
+    folder = _nearest_existing(path.parent)
+    if not folder.is_dir():
+        raise UserError(f"{path}: cannot be written: {folder} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be written in {folder}: {exc.strerror or exc}") from None
+
+
+def _nearest_existing(folder: Path) -> Path:
+    """``folder``, or its closest ancestor that exists (the missing folders are made when writing)."""
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def _write_output(path: Path, image) -> None:
+    """Write beside the target and rename, so that a failed write never leaves a half-written image.
+
+    The output was checked before rendering; should writing still fail (a full disk, a folder removed
+    meanwhile), the render is kept as an EXR in the temporary folder and the error line says where.
+    """
+    from scenes.images import write_image
+
+    partial = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, partial = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+        os.close(handle)
+        write_image(partial, image)
+        os.replace(partial, path)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be written ({exc.strerror or exc}); {_keep(path, image)}") from None
+    finally:
+        if partial is not None and os.path.exists(partial):
+            os.remove(partial)
+
+
+def _keep(path: Path, image) -> str:
+    """Save a render that could not go where asked, so that its time is not lost; say where it went."""
+    from scenes.images import write_image
+
+    try:
+        handle, kept = tempfile.mkstemp(prefix=f"pbrfit-{path.stem}-", suffix=".exr")
+        os.close(handle)
+        write_image(kept, image)
+    except OSError as exc:
+        return f"the render could not be kept either ({exc.strerror or exc})"
+    return f"the render is kept in {kept}"
 
 
 def _render_command(args) -> int:
     from scenes import presets
-    from scenes.presets.common import parse_size
+    from scenes.presets.options import SEED, SPP
 
     from .render import render
-    from scenes.images import write_image
 
     _check_output(args.out)
+    # --spp 0 must not mean "the preset's default"; a seed must fit the sampler's 32 bits.
+    spp = None if args.spp is None else SPP.check("--spp", args.spp)
+    SEED.check("--seed", args.seed)
     if args.model is not None:
         if args.preset:
             raise UserError("give either a preset or --model, not both")
@@ -103,36 +180,49 @@ def _render_command(args) -> int:
             raise UserError("name a preset (see `pbrfit presets`) or give --model FILE.glb")
         if args.preset not in presets.PRESETS:
             raise UserError(f"unknown preset {args.preset!r}; choose one of: {', '.join(sorted(presets.PRESETS))}")
-        options = presets.PRESETS[args.preset].options
-        overrides = {}
-        for flag, names in _ASSET_FLAGS.items():
-            value = getattr(args, flag)
-            if value is None:
-                continue
-            if not value.exists():
-                raise UserError(f"{value}: no such file or folder (given to --{flag})")
-            target = next((n for n in names if n in options), None)
-            if target is None:
-                raise UserError(f"preset {args.preset!r} takes no --{flag}; its options are: {', '.join(options)}")
-            overrides[target] = str(value)
-        if args.env is not None:
-            if "skybox" not in options:
-                raise UserError(f"preset {args.preset!r} takes no --env")
-            overrides["skybox"] = str(args.env)
-        for item in args.set:
-            name, sep, text = item.partition("=")
-            if not sep:
-                raise UserError(f"--set takes NAME=VALUE, got {item!r}")
-            overrides[name.strip()] = _parse_value(text.strip())
-        if args.size:
-            overrides["size"] = parse_size(args.size)
-        if args.spp:
-            overrides["spp"] = args.spp
+        overrides = _preset_overrides(args, presets.PRESETS[args.preset].options, spp)
         scene = presets.preset(args.preset, **overrides)
-    image = render(scene, spp=args.spp, seed=args.seed, desc=args.preset or args.model.name)
-    write_image(args.out, image)
+    image = render(scene, spp=spp, seed=args.seed, desc=args.preset or args.model.name)
+    _write_output(args.out, image)
     print(f"wrote {args.out} ({image.shape[1]}x{image.shape[0]})")
     return 0
+
+
+def _preset_overrides(args, options: dict, spp: int | None) -> dict:
+    """The preset options the flags and ``--set`` give; an option given twice is a mistake, not a silent pick."""
+    from scenes.presets.common import parse_size
+
+    overrides, given_by = {}, {}
+
+    def give(name, value, source):
+        if name in overrides:
+            raise UserError(f"{source}: {name} is already given by {given_by[name]}; give it once")
+        overrides[name], given_by[name] = value, source
+
+    for flag, names in _ASSET_FLAGS.items():
+        value = getattr(args, flag)
+        if value is None:
+            continue
+        if not value.exists():
+            raise UserError(f"{value}: no such file or folder (given to --{flag})")
+        target = next((n for n in names if n in options), None)
+        if target is None:
+            raise UserError(f"preset {args.preset!r} takes no --{flag}; its options are: {', '.join(options)}")
+        give(target, str(value), f"--{flag}")
+    if args.env is not None:
+        if "skybox" not in options:
+            raise UserError(f"preset {args.preset!r} takes no --env")
+        give("skybox", str(args.env), "--env")
+    if args.size is not None:
+        give("size", parse_size(args.size, "--size"), "--size")
+    if spp is not None:
+        give("spp", spp, "--spp")
+    for item in args.set:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise UserError(f"--set takes NAME=VALUE, got {item!r}")
+        give(name.strip(), _parse_value(text.strip()), f"--set {name.strip()}")
+    return overrides
 
 
 def _model_scene(args) -> dict:
@@ -141,10 +231,11 @@ def _model_scene(args) -> dict:
 
     if args.skybox is not None and args.env is not None:
         raise UserError("give --skybox or --env, not both")
-    size = parse_size(args.size) if args.size else (512, 512)
+    size = parse_size(args.size, "--size") if args.size is not None else (512, 512)
     # The model's own environment (a white sky when it has no light) gives way to the skybox,
     # the procedural sky by default, so that reflections show something.
-    scene = load_gltf(args.model, resolution=size, spp=args.spp or 64, environment=None)
+    scene = load_gltf(args.model, resolution=size, spp=64 if args.spp is None else args.spp,
+                      environment=None)
     sky = args.skybox or args.env
     scene["environment"] = environment(str(sky) if sky is not None else None)
     return scene
@@ -155,7 +246,8 @@ def _presets_command(args) -> int:
 
     for entry in PRESETS.values():
         print(f"{entry.name:16s} {entry.course:12s} {entry.summary}")
-        print(f"{'':16s} options: {', '.join(f'{k}={v!r}' for k, v in entry.options.items())}")
+        for name, default in entry.options.items():
+            print(f"{'':16s} {name}={default!r}: {entry.rules[name].describe()}")
     return 0
 
 
@@ -178,7 +270,10 @@ def _fit_command(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except UserError as exc:
+        return _fail(exc)
     handlers = {"render": _render_command, "presets": _presets_command, "demo": _demo_command, "fit": _fit_command}
     try:
         # Imported here so that `pbrfit --help` is instant and bootstrap errors are reported as one line.

@@ -7,38 +7,16 @@ every pass (same spp each time; the seed is an opaque value).
 """
 from __future__ import annotations
 
-import re
 import time
 
 import numpy as np
 
-from scenes.errors import AssetError
-
-_PLUGIN_ERROR = re.compile(r"^(AssetError|ValueError|BackendError): (.+)$", re.MULTILINE)
-
 
 def load_scene(scene):
-    """``mi.load_dict`` that turns a plugin's ``AssetError``/``ValueError`` back into that exception.
+    """A scene dict loaded by ``scenes.loader.load_dict`` (a plugin's error as one line); a loaded scene as is."""
+    from scenes.loader import load_dict
 
-    Mitsuba wraps errors raised in Python plugin constructors into a
-    ``RuntimeError`` carrying a formatted traceback; users should see the one
-    line that names their file and its problem instead.
-    """
-    import mitsuba as mi
-
-    if not isinstance(scene, dict):
-        return scene
-    try:
-        return mi.load_dict(scene)
-    except RuntimeError as exc:
-        matches = _PLUGIN_ERROR.findall(str(exc))
-        if matches:
-            kind, message = matches[-1]
-            if kind == "AssetError":
-                path, _, problem = message.partition(": ")
-                raise AssetError(path, problem) from None
-            raise ValueError(message) from None
-        raise
+    return load_dict(scene) if isinstance(scene, dict) else scene
 
 
 def _pass_spp(total: int, limit: int = 16) -> int:
@@ -61,16 +39,22 @@ def render(scene, spp: int | None = None, seed: int = 0, progress: bool = True, 
 
     ``spp`` defaults to the sensor's sampler; passes of at most ``pass_limit`` spp
     (default: ``PASS_SAMPLES`` samples per pass, at least 16 spp). A progress bar appears when the
-    render takes more than a second. Raises ``ValueError`` if the image holds
+    render takes more than a second. Raises ``ValueError`` for an ``spp`` or a ``seed`` out of range
+    (``scenes.presets.options``: spp in [1, 65536], seed in [0, 2**32 - 1]), and if the image holds
     NaN or infinite values (a bug or a broken input, never silently written).
     """
     import drjit as dr
     import mitsuba as mi
     from tqdm import tqdm
 
+    from scenes.presets.options import SEED, SPP
+
+    # Checked before loading: spp 0 would silently mean the default, a negative seed fails deep in Dr.Jit.
+    spp = None if spp is None else SPP.check("spp", spp)
+    seed = SEED.check("seed", seed)
     scene = load_scene(scene)
     sensor = scene.sensors()[0]
-    total = int(spp or sensor.sampler().sample_count())
+    total = spp or int(sensor.sampler().sample_count())
     if pass_limit is None:
         width, height = (int(v) for v in sensor.film().crop_size())
         pass_limit = max(16, PASS_SAMPLES // max(1, width * height))
@@ -79,7 +63,8 @@ def render(scene, spp: int | None = None, seed: int = 0, progress: bool = True, 
     accumulated = None
     with tqdm(total=total, desc=desc, unit="spp", delay=1.0, disable=not progress, leave=False) as bar:
         for index in range(passes):
-            image = mi.render(scene, spp=per_pass, seed=seed + index)
+            # Each pass its own seed; wrapped so that a seed near 2**32 stays a valid 32-bit seed.
+            image = mi.render(scene, spp=per_pass, seed=(seed + index) % 2**32)
             dr.eval(image)
             accumulated = image if accumulated is None else accumulated + image
             bar.update(per_pass)

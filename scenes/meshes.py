@@ -21,13 +21,15 @@ def make_mesh(name: str, positions, faces, normals=None, uvs=None, bsdf: dict | 
     """
     import mitsuba as mi
 
+    from .loader import load_dict
+
     positions = np.asarray(positions, np.float32).reshape(-1, 3)
     faces = np.asarray(faces, np.uint32).reshape(-1, 3)
     props = mi.Properties()
     if bsdf is not None:
-        props["bsdf"] = mi.load_dict(bsdf)
+        props["bsdf"] = load_dict(bsdf)  # a plugin's refusal as one line
     if emitter is not None:
-        props["emitter"] = mi.load_dict(emitter)
+        props["emitter"] = load_dict(emitter)
     mesh = mi.Mesh(name, len(positions), len(faces), props,
                    has_vertex_normals=normals is not None, has_vertex_texcoords=uvs is not None)
     params = mi.traverse(mesh)

@@ -9,26 +9,12 @@ import numpy as np
 from .. import procedural
 from ..errors import AssetError
 from ..images import as_image, bitmap_texture
+from .options import FOV, SPP, parse_size  # noqa: F401  (parse_size is used from here by the command line)
 
 #: The course's light: a point light at (-2, 1, -1.5) of colour (1, 1, 1).
 COURSE_LIGHT_POSITION = (-2.0, 1.0, -1.5)
 DEFAULT_SIZE = (256, 256)
 DEFAULT_SPP = 64
-
-
-def parse_size(size) -> tuple[int, int]:
-    """(w, h), "WxH" or an int -> (w, h); a clear ValueError otherwise."""
-    if isinstance(size, str):
-        parts = size.lower().split("x")
-        if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-            raise ValueError(f"size must look like WIDTHxHEIGHT (e.g. 256x256), got {size!r}")
-        size = (int(parts[0]), int(parts[1]))
-    elif isinstance(size, int):
-        size = (size, size)
-    w, h = (int(v) for v in size)
-    if not (1 <= w <= 16384 and 1 <= h <= 16384):
-        raise ValueError(f"size must be between 1x1 and 16384x16384, got {w}x{h}")
-    return w, h
 
 
 def camera(origin, target=(0, 0, 0), up=(0, 1, 0), fov: float = 40.0, size=DEFAULT_SIZE, spp: int = DEFAULT_SPP,
@@ -37,8 +23,8 @@ def camera(origin, target=(0, 0, 0), up=(0, 1, 0), fov: float = 40.0, size=DEFAU
     import mitsuba as mi
 
     w, h = parse_size(size)
-    if int(spp) < 1:
-        raise ValueError(f"spp must be at least 1, got {spp}")
+    # Checked here too, for scenes built in Python without a preset; Mitsuba's own refusal would be a traceback.
+    spp, fov = SPP.check("spp", spp), FOV.check("fov", fov)
     return {
         "type": "perspective",
         "fov": float(fov),

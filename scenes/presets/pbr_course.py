@@ -9,14 +9,35 @@ at (-2, 1, -1.5) of colour (1, 1, 1), is every preset's default, and its
 """
 from __future__ import annotations
 
+from materials.phong import SHININESS_MAX
+
 from .. import procedural
 from . import register
 from .common import (COURSE_LIGHT_POSITION, DEFAULT_SIZE, DEFAULT_SPP, ambient, camera, course_point_light,
                      environment, integrator, rgb_or_texture, texture_or_default)
+from .options import LIGHT, SIZE, SPP, Colour, Image, Number, Optional
 
 # Looking from the light's side (the light is at z = -1.5) so the lit hemisphere faces the camera.
 _SPHERE_CAMERA = dict(origin=(0.0, 0.3, -3.6), target=(0, 0, 0), fov=38.0)
 _DEFAULT_DIFFUSE = (0.8, 0.25, 0.1)
+
+# The rules of the options the presets share (options.py).
+_COLOUR_OR_IMAGE = Colour(0.0, 1.0, image=True)
+_SHININESS = Number(0.0, SHININESS_MAX)
+_LIGHT = Optional(LIGHT, "no point light")
+#: The constant environment's radiance: the course's "ambient" is a few hundredths of the light.
+_AMBIENT = Number(0.0, 100.0)
+_PHONG_RULES = dict(diffuse=_COLOUR_OR_IMAGE, shininess=_SHININESS, light_position=_LIGHT, ambient_level=_AMBIENT,
+                    size=SIZE, spp=SPP)
+
+
+def _phong_rules(without: tuple = (), **extra) -> dict:
+    """The Phong family's shared rules, less the options a preset lacks, plus its own."""
+    return {**{k: v for k, v in _PHONG_RULES.items() if k not in without}, **extra}
+
+#: Spheres per side of the pbr_spheres grid: count² shapes and BSDFs; 32 (1024 spheres) loads in a fraction
+#: of a second, and far more would only shrink each sphere below a pixel.
+MAX_SPHERE_COUNT = 32
 
 
 def _phong_scene(bsdf: dict, size, spp: int, light_position, ambient_level, emitter: dict | None = None) -> dict:
@@ -51,7 +72,7 @@ def _phong(diffuse=_DEFAULT_DIFFUSE, specular=0.5, shininess=60.0, metalness=0.0
             "metal_color": {"type": "rgb", "value": list(map(float, metal_color))}}
 
 
-@register("phong", "TP9 level 0")
+@register("phong", "TP9 level 0", _phong_rules(specular=Number(0.0, 1.0)))
 def phong(diffuse=_DEFAULT_DIFFUSE, specular: float = 0.5, shininess: float = 60.0,
           light_position=COURSE_LIGHT_POSITION, ambient_level: float = 0.05, size=DEFAULT_SIZE,
           spp: int = DEFAULT_SPP) -> dict:
@@ -59,7 +80,8 @@ def phong(diffuse=_DEFAULT_DIFFUSE, specular: float = 0.5, shininess: float = 60
     return _phong_scene(_phong(diffuse, specular, shininess), size, spp, light_position, ambient_level)
 
 
-@register("phong_albedo", "TP9 level 0")
+@register("phong_albedo", "TP9 level 0", _phong_rules(
+    without=("diffuse",), albedo=Optional(Image(), "the procedural uv test texture")))
 def phong_albedo(albedo=None, shininess: float = 60.0, light_position=COURSE_LIGHT_POSITION,
                  ambient_level: float = 0.05, size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """The "albedo" material: the diffuse colour from a texture (``DuckTexture.png``, ``WaterBottleTexture.png``)."""
@@ -67,7 +89,8 @@ def phong_albedo(albedo=None, shininess: float = 60.0, light_position=COURSE_LIG
     return _phong_scene(_phong(diffuse=diffuse, shininess=shininess), size, spp, light_position, ambient_level)
 
 
-@register("phong_metalness", "TP9 level 0")
+@register("phong_metalness", "TP9 level 0", _phong_rules(
+    metalness=Optional(Image(), "procedural stripes"), metal_color=Colour(0.0, 1.0)))
 def phong_metalness(metalness=None, diffuse=_DEFAULT_DIFFUSE, shininess: float = 60.0,
                     metal_color=(0.664, 0.824, 0.850), light_position=COURSE_LIGHT_POSITION,
                     ambient_level: float = 0.05, size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
@@ -77,7 +100,8 @@ def phong_metalness(metalness=None, diffuse=_DEFAULT_DIFFUSE, shininess: float =
     return _phong_scene(bsdf, size, spp, light_position, ambient_level)
 
 
-@register("phong_roughness", "TP9 level 0")
+@register("phong_roughness", "TP9 level 0", _phong_rules(
+    roughness=Optional(Image(), "procedural stripes")))
 def phong_roughness(roughness=None, diffuse=_DEFAULT_DIFFUSE, shininess: float = 60.0,
                     light_position=COURSE_LIGHT_POSITION, ambient_level: float = 0.05, size=DEFAULT_SIZE,
                     spp: int = DEFAULT_SPP) -> dict:
@@ -87,7 +111,8 @@ def phong_roughness(roughness=None, diffuse=_DEFAULT_DIFFUSE, shininess: float =
                         ambient_level)
 
 
-@register("phong_ao", "TP9 level 1")
+@register("phong_ao", "TP9 level 1", _phong_rules(
+    without=("shininess",), occlusion=Optional(Image(), "procedural grooves")))
 def phong_ao(occlusion=None, diffuse=_DEFAULT_DIFFUSE, light_position=COURSE_LIGHT_POSITION,
              ambient_level: float = 0.05, size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """Ambient occlusion: the result multiplied by an AO map (``AOmap.png``, ``AOmap2.png``)."""
@@ -95,7 +120,8 @@ def phong_ao(occlusion=None, diffuse=_DEFAULT_DIFFUSE, light_position=COURSE_LIG
     return _phong_scene(_phong(diffuse=diffuse, occlusion=ao), size, spp, light_position, ambient_level)
 
 
-@register("emission", "TP9 level 1")
+@register("emission", "TP9 level 1", _phong_rules(
+    without=("shininess",), emissive=Optional(_COLOUR_OR_IMAGE, "procedural stripes"), strength=Number(0.0, 1e4)))
 def emission(emissive=None, strength: float = 2.0, diffuse=(0.3, 0.3, 0.3), light_position=None,
              ambient_level: float = 0.02, size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """An emissive sphere (textured radiance × ``strength``) lighting a floor, in a dim room.
@@ -129,15 +155,17 @@ def _scaled(texture_dict: dict, factor: float) -> dict:
     return {**texture_dict, "bitmap": mi.Bitmap(np.asarray(texture_dict["bitmap"], dtype=np.float32) * factor)}
 
 
-@register("pbr_spheres", "TP9 level 2")
+@register("pbr_spheres", "TP9 level 2", dict(
+    base_color=_COLOUR_OR_IMAGE, count=Number(2, MAX_SPHERE_COUNT, integer=True),
+    skybox=Optional(Image("a cube-map folder, an image file, or sky", arrays=False), "the procedural sky"),
+    light_position=_LIGHT, size=SIZE, spp=SPP))
 def pbr_spheres(base_color=(0.9, 0.55, 0.2), count: int = 5, skybox=None, light_position=None,
                 size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """A grid of ``gltf_pbr`` spheres: metallic 0 → 1 left to right, roughness 0 → 1 top to bottom, in the skybox."""
     import mitsuba as mi
 
-    if int(count) < 2:
-        raise ValueError(f"count must be at least 2, got {count}")
-    n = int(count)
+    n = count
+    base = rgb_or_texture(base_color, "srgb", 3)  # an image is read once, not once per sphere
     spacing = 2.2
     half = 0.5 * spacing * (n - 1)
     scene = {"type": "scene", "integrator": integrator(max_depth=4),
@@ -150,7 +178,7 @@ def pbr_spheres(base_color=(0.9, 0.55, 0.2), count: int = 5, skybox=None, light_
             scene[f"sphere_r{row}_m{col}"] = {
                 "type": "sphere", "radius": 1.0,
                 "to_world": mi.ScalarTransform4f().translate([col * spacing - half, half - row * spacing, 0.0]),
-                "bsdf": {"type": "gltf_pbr", "base_color": rgb_or_texture(base_color, "srgb", 3),
+                "bsdf": {"type": "gltf_pbr", "base_color": base,
                          "metallic": {"type": "uniform", "value": metallic},
                          "roughness": {"type": "uniform", "value": roughness}},
             }

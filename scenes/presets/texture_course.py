@@ -16,6 +16,7 @@ from ..meshes import quad
 from . import register
 from .common import (DEFAULT_SIZE, DEFAULT_SPP, ambient, camera, course_point_light, environment, integrator,
                      texture_or_default)
+from .options import FOV, LIGHT, SIZE, SPP, Choice, Flag, Image, Number, Optional
 
 # The quad seen from +z, filling most of the frame.
 _QUAD_CAMERA = dict(origin=(0, 0, 3.2), target=(0, 0, 0), fov=40.0)
@@ -30,9 +31,17 @@ _PHOTOMETRIC_LIGHTS = [((2.0 * math.cos(math.radians(35)) * math.cos(a), 2.0 * m
                        for a, colour in ((math.radians(-150), (1.0, 0.0, 0.0)), (math.radians(-30), (0.0, 1.0, 0.0)),
                                          (math.radians(90), (0.0, 0.0, 1.0)))]
 RELIEF_LIGHTING = ("side", "photometric")
+_LOOKS = {"front": (0, 0, -1), "back": (0, 0, 1), "left": (-1, 0, 0), "right": (1, 0, 0),
+          "up": (0, 1, 0), "down": (0, -1, 0)}
+
+_BRICKS = "procedural bricks"
+_SKYBOX = Optional(Image("a cube-map folder, an image file, or sky", arrays=False), "the procedural sky")
+#: A bump height step in texel widths: beyond a few hundred the relief is all grazing slopes.
+_BUMP_SCALE = Number(-1000.0, 1000.0)
 
 
-@register("textured_quad", "TP8 level 0")
+@register("textured_quad", "TP8 level 0", dict(
+    texture=Optional(Image(), "the procedural uv test texture"), lit=Flag(), size=SIZE, spp=SPP))
 def textured_quad(texture=None, lit: bool = False, size=DEFAULT_SIZE, spp: int = 16) -> dict:
     """A textured quad: the course's two triangles with UVs, unlit (the texture as is) or lit.
 
@@ -67,7 +76,9 @@ def _relief_scene(bsdf: dict, size, spp: int, light_position, lighting: str = "s
     return scene
 
 
-@register("bump", "TP8 level 1")
+@register("bump", "TP8 level 1", dict(
+    height=Optional(Image(), _BRICKS), texture=Optional(Image(), "the bricks' colours"), scale=_BUMP_SCALE,
+    light_position=LIGHT, lighting=Choice(RELIEF_LIGHTING), size=SIZE, spp=SPP))
 def bump(height=None, texture=None, scale: float = 4.0, light_position=_RELIEF_LIGHT, lighting: str = "side",
          size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """Bump mapping: a quad whose normal is perturbed by a height map, lit from the side.
@@ -86,7 +97,9 @@ def bump(height=None, texture=None, scale: float = 4.0, light_position=_RELIEF_L
     return _relief_scene(bsdf, size, spp, light_position, lighting)
 
 
-@register("normal_map", "TP8 level 1")
+@register("normal_map", "TP8 level 1", dict(
+    normals=Optional(Image(), "derived from the procedural bricks"), texture=Optional(Image(), "the bricks' colours"),
+    flip_y=Flag(), light_position=LIGHT, lighting=Choice(RELIEF_LIGHTING), size=SIZE, spp=SPP))
 def normal_map(normals=None, texture=None, flip_y: bool = False, light_position=_RELIEF_LIGHT,
                lighting: str = "side", size=DEFAULT_SIZE, spp: int = DEFAULT_SPP) -> dict:
     """Normal mapping: a quad shaded with a tangent-space normal map, lit from the side.
@@ -102,7 +115,8 @@ def normal_map(normals=None, texture=None, flip_y: bool = False, light_position=
     return _relief_scene(bsdf, size, spp, light_position, lighting)
 
 
-@register("skybox", "TP8 level 2")
+@register("skybox", "TP8 level 2", dict(
+    skybox=_SKYBOX, look=Choice(tuple(_LOOKS)), fov=FOV, scale=Number(0.0, 1e4), size=SIZE, spp=SPP))
 def skybox(skybox=None, look="front", fov: float = 90.0, scale: float = 1.0, size=DEFAULT_SIZE, spp: int = 4) -> dict:
     """The skybox alone, seen from its centre.
 
@@ -110,17 +124,15 @@ def skybox(skybox=None, look="front", fov: float = 90.0, scale: float = 1.0, siz
     image, one image for all six faces (the parrot ``pic.png``), or ``"sky"``
     (default, procedural). ``look``: front (-z), back, left, right, up, down.
     """
-    directions = {"front": (0, 0, -1), "back": (0, 0, 1), "left": (-1, 0, 0), "right": (1, 0, 0),
-                  "up": (0, 1, 0), "down": (0, -1, 0)}
-    if look not in directions:
-        raise ValueError(f"look must be one of {', '.join(directions)}, got {look!r}")
     up = (0, 0, -1) if look in ("up", "down") else (0, 1, 0)
     return {"type": "scene", "integrator": integrator(max_depth=1),
-            "sensor": camera(origin=(0, 0, 0), target=directions[look], up=up, fov=fov, size=size, spp=spp),
+            "sensor": camera(origin=(0, 0, 0), target=_LOOKS[look], up=up, fov=fov, size=size, spp=spp),
             "sky": environment(skybox, scale=scale)}
 
 
-@register("mirror", "TP8 level 2")
+@register("mirror", "TP8 level 2", dict(
+    skybox=_SKYBOX, mesh=Optional(Image("a .ply, .obj, .glb or .gltf file", arrays=False), "the sphere alone"),
+    roughness=Number(0.0, 1.0), size=SIZE, spp=SPP))
 def mirror(skybox=None, mesh=None, roughness: float = 0.0, size=DEFAULT_SIZE, spp: int = 32) -> dict:
     """A mirror sphere (the course's reflect(I, N)) inside the skybox, and optionally any mesh beside it.
 

@@ -29,7 +29,7 @@ def test_render_takes_course_assets(tmp_path, shared_asset):
     (["render", "nope", "--out", "x.png"], "unknown preset 'nope'"),
     (["render", "bump", "--height", "/no/such.png", "--out", "x.png"], "/no/such.png: no such file"),
     (["render", "skybox", "--height", "{asset}", "--out", "x.png"], "takes no --height"),
-    (["render", "bump", "--size", "12by3", "--out", "x.png"], "size must look like WIDTHxHEIGHT"),
+    (["render", "bump", "--size", "12by3", "--out", "x.png"], "--size: must look like WIDTHxHEIGHT"),
     (["render", "bump", "--out", "x.gif"], "must end in .png"),
     (["render", "bump", "--height", "{bad_image}", "--out", "x.png"], "cannot read image"),
     (["render", "skybox", "--skybox", "{empty_dir}", "--out", "x.png"], "cube map is missing face px"),

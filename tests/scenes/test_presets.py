@@ -31,7 +31,7 @@ def test_unknown_preset_and_option_are_clear():
         scenes.preset("nope")
     with pytest.raises(ValueError, match="preset 'skybox' takes no option 'height'"):
         scenes.preset("skybox", height="x.png")
-    with pytest.raises(ValueError, match="size must be between"):
+    with pytest.raises(ValueError, match="size: must be between"):
         scenes.preset("skybox", size=(0, 10))
 
 
@@ -122,5 +122,5 @@ def test_photometric_lighting_gives_each_channel_its_own_light():
 
 
 def test_unknown_relief_lighting_is_a_clear_error():
-    with pytest.raises(ValueError, match="lighting must be one of side, photometric"):
+    with pytest.raises(ValueError, match="lighting: must be one of side, photometric"):
         scenes.preset("bump", lighting="studio")
