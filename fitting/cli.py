@@ -231,6 +231,12 @@ def _model_scene(args) -> dict:
 
     if args.skybox is not None and args.env is not None:
         raise UserError("give --skybox or --env, not both")
+    # A model brings its own textures: a preset's flags would be silently ignored, so they are refused.
+    ignored = [f"--{flag}" for flag in _ASSET_FLAGS if flag != "skybox" and getattr(args, flag) is not None]
+    if args.set:
+        ignored.append("--set")
+    if ignored:
+        raise UserError(f"--model takes no {', '.join(ignored)} (only --skybox or --env, --size, --spp, --seed)")
     size = parse_size(args.size, "--size") if args.size is not None else (512, 512)
     # The model's own environment (a white sky when it has no light) gives way to the skybox,
     # the procedural sky by default, so that reflections show something.

@@ -72,6 +72,22 @@ def test_model_spp_is_checked(tmp_path, capsys, shared_asset):
     assert_one_line_error(code, lines, "--spp: must be a whole number")
 
 
+def test_model_refuses_the_flags_it_would_ignore(tmp_path, capsys):
+    """--set and the preset's image flags used to be dropped without a word when rendering a model."""
+    model = tmp_path / "any.glb"
+    code, lines = run(["render", "--model", str(model), "--set", "roughness=0.5", "--height", str(tmp_path),
+                       "--out", str(tmp_path / "x.png")], capsys)
+    assert_one_line_error(code, lines, "--model takes no --height, --set")
+
+
+def test_presets_lists_each_options_limits(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    assert "count=5: a whole number in [2, 32]" in out
+    assert "roughness=0.0: a number in [0, 1]" in out
+    assert "lit=False: true or false" in out
+
+
 def test_a_huge_sphere_count_is_refused_before_building(tmp_path):
     """count=100000 reached 3.4 GB in 30 s and was still building: now refused at once. In a subprocess with a
     time limit, so that a regression fails the test instead of filling the machine's memory."""
