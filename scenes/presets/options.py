@@ -53,6 +53,11 @@ def _number(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
 
+def _as_sequence(value):
+    """A 1-D numpy array as a list (Python callers give those for colours and points); anything else as is."""
+    return value.tolist() if isinstance(value, np.ndarray) and value.ndim == 1 else value
+
+
 def _span(lo: float, hi: float, lo_open: bool = False) -> str:
     return f"{'(' if lo_open else '['}{_number(lo)}, {_number(hi)}]"
 
@@ -133,7 +138,7 @@ class Colour(Rule):
     def check(self, name, value):
         if self.image and (_is_path(value) or isinstance(value, (np.ndarray, dict))):
             return _checked_image(self, name, value)
-        components = [value] if _is_real(value) else value
+        components = [value] if _is_real(value) else _as_sequence(value)
         if not (isinstance(components, (tuple, list)) and len(components) in (1, 3)
                 and all(_is_real(c) and math.isfinite(float(c)) and self.lo <= float(c) <= self.hi
                         for c in components)):
@@ -153,6 +158,7 @@ class Point(Rule):
     extent: float = 1000.0
 
     def check(self, name, value):
+        value = _as_sequence(value)
         if not (isinstance(value, (tuple, list)) and len(value) == 3
                 and all(_is_real(c) and math.isfinite(float(c)) and abs(float(c)) <= self.extent for c in value)):
             self.refuse(name, value)

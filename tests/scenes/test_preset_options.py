@@ -65,6 +65,9 @@ def test_rules_refuse_what_they_should():
     with pytest.raises(ValueError, match="light_position: must be a point"):
         Point().check("light_position", [1.0, 2.0])
     assert Point().check("light_position", [1, 2, 3]) == (1.0, 2.0, 3.0)
+    assert Point().check("light_position", np.array([1.0, 2.0, 3.0])) == (1.0, 2.0, 3.0)
+    assert Colour().check("metal_color", np.array([0.5, 0.25, 1.0])) == (0.5, 0.25, 1.0)
+    assert Colour().check("diffuse", 0.5) == (0.5, 0.5, 0.5)
 
 
 def test_sizes_are_bounded_in_pixels():
