@@ -4,7 +4,7 @@
     pbrfit render --model FILE.glb|FILE.gltf [--skybox DIR | --env FILE] --out FILE
     pbrfit presets
     pbrfit demo --out DIR
-    pbrfit fit CONFIG.toml --out DIR [--resume]
+    pbrfit fit CONFIG.toml --out DIR [--resume | --overwrite]
 
 User mistakes (a missing or unreadable file, an unknown preset, a bad size,
 an option out of range, an output that cannot be written) print one line,
@@ -59,6 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--spp", type=int, help="samples per pixel, 1 to 65536")
     render.add_argument("--size", help="image size WIDTHxHEIGHT, e.g. 512x512 (at most 4096x4096 pixels)")
     render.add_argument("--seed", type=int, default=0, help="sampler seed, 0 to 2**32 - 1")
+    render.add_argument("--denoise", action="store_true",
+                        help="denoise the picture (Intel Open Image Denoise, CPU): for looking at, not for measuring")
     render.add_argument("--out", type=Path, required=True, help="output .png (tonemapped sRGB) or .exr (linear)")
 
     commands.add_parser("presets", help="list the presets and their options")
@@ -71,7 +73,9 @@ def _parser() -> argparse.ArgumentParser:
     fit = commands.add_parser("fit", help="fit material maps to target images, from a TOML config")
     fit.add_argument("config", type=Path)
     fit.add_argument("--out", type=Path, required=True)
-    fit.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    again = fit.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    again.add_argument("--overwrite", action="store_true", help="start again in an --out that holds another fit")
     return parser
 
 
@@ -165,7 +169,7 @@ def _render_command(args) -> int:
     from scenes import presets
     from scenes.presets.options import SEED, SPP
 
-    from .render import render
+    from .render import render, render_denoised
 
     _check_output(args.out)
     # --spp 0 must not mean "the preset's default"; a seed must fit the sampler's 32 bits.
@@ -182,7 +186,8 @@ def _render_command(args) -> int:
             raise UserError(f"unknown preset {args.preset!r}; choose one of: {', '.join(sorted(presets.PRESETS))}")
         overrides = _preset_overrides(args, presets.PRESETS[args.preset].options, spp)
         scene = presets.preset(args.preset, **overrides)
-    image = render(scene, spp=spp, seed=args.seed, desc=args.preset or args.model.name)
+    render_for_display = render_denoised if args.denoise else render
+    image = render_for_display(scene, spp=spp, seed=args.seed, desc=args.preset or args.model.name)
     _write_output(args.out, image)
     print(f"wrote {args.out} ({image.shape[1]}x{image.shape[0]})")
     return 0
@@ -226,8 +231,8 @@ def _preset_overrides(args, options: dict, spp: int | None) -> dict:
 
 
 def _model_scene(args) -> dict:
-    from scenes import load_gltf
-    from scenes.presets.common import environment, parse_size
+    from scenes.environments import model_in_skybox
+    from scenes.presets.common import parse_size
 
     if args.skybox is not None and args.env is not None:
         raise UserError("give --skybox or --env, not both")
@@ -238,13 +243,7 @@ def _model_scene(args) -> dict:
     if ignored:
         raise UserError(f"--model takes no {', '.join(ignored)} (only --skybox or --env, --size, --spp, --seed)")
     size = parse_size(args.size, "--size") if args.size is not None else (512, 512)
-    # The model's own environment (a white sky when it has no light) gives way to the skybox,
-    # the procedural sky by default, so that reflections show something.
-    scene = load_gltf(args.model, resolution=size, spp=64 if args.spp is None else args.spp,
-                      environment=None)
-    sky = args.skybox or args.env
-    scene["environment"] = environment(str(sky) if sky is not None else None)
-    return scene
+    return model_in_skybox(args.model, args.skybox or args.env, size=size, spp=64 if args.spp is None else args.spp)
 
 
 def _presets_command(args) -> int:
@@ -270,9 +269,38 @@ def _demo_command(args) -> int:
 
 
 def _fit_command(args) -> int:
-    from . import run_fit_command
+    return run_fit_command(args.config, args.out, resume=args.resume, overwrite=args.overwrite)
 
-    return int(run_fit_command(args.config, args.out, resume=args.resume))
+
+def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool = False) -> int:
+    """``pbrfit fit``: 0 done, 1 diverged or failed late (best maps kept), 2 a user error, 130 interrupted."""
+    from scenes.errors import AssetError
+
+    from . import ConfigError, FitError, fit, load_config
+
+    try:
+        config = load_config(config_path)
+        result = fit(config, out_dir, resume=resume, overwrite=overwrite)
+    except (ConfigError, AssetError, FitError) as error:
+        return _fail(error)
+    except KeyboardInterrupt:  # while the targets render or the kernels compile
+        checkpoint = Path(out_dir) / "checkpoint" / "state.npz"
+        if checkpoint.is_file():
+            print(f"pbrfit: interrupted; {checkpoint} is kept as it was; continue with --resume", file=sys.stderr)
+        else:
+            print("pbrfit: interrupted before the first step; nothing saved", file=sys.stderr)
+        return 130
+    if result.status == "interrupted":
+        print(f"pbrfit: {result.message}", file=sys.stderr)
+        return 130
+    if result.status in ("diverged", "failed"):
+        print(f"pbrfit: error: {result.message}", file=sys.stderr)
+        return 1
+    errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"
+                     for n, p in result.report["params"].items() if p.get("rmse_seen") is not None)
+    print(f"pbrfit: done in {result.report['seconds']:.1f} s, {result.report['iterations']} steps"
+          + (f"; {errs}" if errs else "") + f"; outputs in {out_dir} (open {Path(out_dir) / 'index.html'})")
+    return 0
 
 
 def main(argv=None) -> int:
