@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import resize
+from .resample import resize
 
 
 def seen_mask(coverage, threshold: float = 0.0) -> np.ndarray:
