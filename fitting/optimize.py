@@ -110,6 +110,7 @@ class FitRun:
         self.view_loss = ViewLoss(problem, self.loss_fn, self.settings.spp, frozen=FROZEN)
         #: Filled by ``analyse``: the chosen answers, their sigma, the selection's evidence.
         self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
+        self.analysis_error = None
 
     # -------------------------------------------------------------- start / restore
     def start(self):
@@ -159,7 +160,7 @@ class FitRun:
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
         chosen, selection = select_models(self.problem, estimates, found.sigma, max(16, 4 * self.settings.spp),
-                                          found.constant_sigma)
+                                          found.constant_information)
         self.sigma = {}
         for fp in self.problem.fitted:
             sigma = np.asarray(found.sigma[fp.key], np.float64)
@@ -255,7 +256,7 @@ class FitRun:
     # -------------------------------------------------------------- the report
     def report(self, status: str, message: str, final: bool, held_psnr: dict, config_print: dict) -> dict:
         state, answers = self.state, self.answers()
-        warnings = []
+        warnings = [self.analysis_error] if self.analysis_error else []
         errors = self.problem.map_errors(answers)
         resolved = self.problem.map_errors(answers, resolved=True)
         per = {}
@@ -490,7 +491,12 @@ class _Writer:
     def finish(self, run: FitRun, status: str, message: str) -> dict:
         held_psnr = {}
         if status != "interrupted":
-            run.analyse()
+            try:
+                run.analyse()
+            except Exception as error:  # noqa: BLE001  (the fit's own answer stands; say what is missing)
+                run.final = None
+                run.analysis_error = f"the uncertainty and model selection failed ({type(error).__name__}: " \
+                                     f"{' '.join(str(error).split())[:200]}); the maps are the fit's estimates"
             run.problem.put_physical(run.answers())
             spp = max(4, min(run.problem.config.target.spp, 32))
             for i, sensor in enumerate(run.problem.held_sensors):

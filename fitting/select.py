@@ -113,8 +113,9 @@ def degrees_of_freedom(answer: np.ndarray, model: str) -> int:
 def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None
                   ) -> tuple[dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}}}); ``sigma`` weighs
-    the texels in a map's constant candidate; ``constant_sigma`` {key: (C,)} is one value's own sigma: where it is
-    most of the prior's spread, the views carry no evidence and the parameter is held at its start."""
+    the texels in a map's constant candidate; ``constant_sigma`` {key: (C,)} is one value's sigma from the views'
+    information alone (not how far the answer is from converged): where it is most of the prior's spread, the
+    views carry no evidence and the parameter is held at its start."""
     no_evidence = {}
     for fp in problem.fitted:
         if constant_sigma is not None and fp.key in constant_sigma:

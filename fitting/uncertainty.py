@@ -51,6 +51,7 @@ class Uncertainty:
     sigma: dict  # key -> sigma (physical units), shaped like the answer: everything the answer may be off by
     posterior: dict  # key -> the statistical part alone (variance): what the views and the prior determine
     constant_sigma: dict  # key -> (C,): sigma of one value per channel for the whole parameter (its own curvature)
+    constant_information: dict  # key -> (C,): that sigma from the views' information alone (no distance term)
     noise_variance: float  # s², per pixel channel
     seconds: float
 
@@ -106,14 +107,17 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
                 # derived copies) *before* the render, as Mitsuba's forward mode needs.
                 fresh = type(leaf)(dr.detach(leaf))
                 dr.enable_grad(fresh)
-                problem.put({fp.key: fresh}, _widths(problem, leaves))
+                # Only this parameter tracks derivatives: the others go in detached, or forward mode would
+                # walk their edges into the scene too.
+                others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
+                problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
                 dr.set_grad(fresh, tangent)
                 dr.enqueue(dr.ADMode.Forward, fresh)
                 dr.traverse(dr.ADMode.Forward, dr.ADFlag.ClearEdges)
                 image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s, seed_grad=s + 1)
                 dr.forward_to(image)
                 tangents.append(np.asarray(dr.grad(image).numpy(), np.float64))
-            problem.put({fp.key: leaf}, _widths(problem, leaves))
+            problem.put(leaves, _widths(problem, leaves))
             curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
             for half in range(2):
                 gradient_c[fp.key][half, c] += float(np.sum(residuals[half] * tangents[half]))
@@ -176,7 +180,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     total = residual / max(count, 1)
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
-    sigma, posteriors, constant = {}, {}, {}
+    sigma, posteriors, constant, information = {}, {}, {}, {}
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
@@ -200,10 +204,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
         constant[fp.key] = np.sqrt(np.minimum(1.0 / (jtj_c / noise + 12.0 / span ** 2) + np.maximum(step2_c, wander_c),
                                               span ** 2 / 12.0))
+        information[fp.key] = np.sqrt(1.0 / (jtj_c / noise + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
             posteriors[fp.key] = 1.0 / (jtj_c / noise + 12.0 / span ** 2)
-    return Uncertainty(sigma, posteriors, constant, noise, time.perf_counter() - t0)
+    return Uncertainty(sigma, posteriors, constant, information, noise, time.perf_counter() - t0)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
