@@ -6,7 +6,8 @@ The parts, each in its module:
 - ``Latents`` (latents.py): the Dr.Jit latents on ``drjit.opt.Adam``, and their averages;
 - ``render_loss`` (step.py): one differentiable step's loss and gradients;
 - ``FitState`` and the checkpoint (state.py);
-- ``OutputFolder`` and everything written (outputs.py).
+- ``OutputFolder`` and everything written (outputs.py);
+- ``texel_uncertainty`` (uncertainty.py) and ``select_models`` (select.py), once at the end.
 
 One step: pick the step's views (seeded by (seed, step), so a resumed fit
 draws the same ones), render them with the current physical values and
@@ -16,6 +17,10 @@ the latents into their running averages. Every ``checkpoint_every`` steps the
 checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
 are not charged to it.
+
+After the last step, ``FitRun.analyse`` gives every texel an uncertainty (uncertainty.py) and keeps,
+per parameter, the simplest model the views support (select.py: the map, one constant, or the start);
+its time is reported apart (``analysis_seconds``), not charged to the budget.
 
 Guards: ``max_skipped`` non-finite steps in a row, or a running median of the
 loss ``divergence_factor`` times above the smallest one seen, stop the fit
