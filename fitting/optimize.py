@@ -46,15 +46,15 @@ from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, wri
 from .params import file_name
 from .problem import Problem
 from .resample import level_for
-from .state import CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, write_checkpoint
+from .state import (CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, thinned,
+                    write_checkpoint)
 from .step import ViewLoss, render_loss, step_views
 
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
-#: Record the step's kernels once and replay them (fitting/step.py). Off: measured here with Dr.Jit 1.5.0, the
-#: second frozen fit of a map in one process corrupts the heap and crashes (docs/performance.md has the
-#: reproducer); ``PBRFIT_FREEZE=1`` turns it on for experiments in a process that runs a single fit.
-FROZEN = os.environ.get("PBRFIT_FREEZE", "0") == "1"
+#: Record the step's render and backward pass once and replay them (fitting/step.py; measured faster,
+#: docs/performance.md). ``PBRFIT_FREEZE=0`` traces every step instead.
+FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
 
@@ -178,6 +178,7 @@ class FitRun:
         if state.step % METRICS_EVERY == 0 or state.step == 1:
             entry["map_error"] = self.problem.map_errors(self.answers())
         state.history.append(entry)
+        state.compact(recent=2 * MEDIAN_WINDOW)  # flat memory over long fits (docs/performance.md)
         self._guard_divergence()
 
     def _apply_hook(self):
@@ -249,7 +250,7 @@ class FitRun:
                 "lr_scale": state.lr_scale, "best_step": state.best_step, "views": len(self.problem.sensors),
                 "held_out_views": len(self.problem.held_sensors), "held_out_psnr": held_psnr, "params": per,
                 "level_changes": state.level_changes, "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
-                "config": config_print, "history": state.history}
+                "config": config_print, "history": thinned(state.history)}
 
 
 def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: bool = False, hooks=(),
@@ -306,6 +307,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
             run.keep_best()
         with _deferred_interrupt():  # a second Ctrl-C must not tear the final checkpoint and report
             report = writer.finish(run, status, message)
+        run.view_loss.release()  # frozen recordings die here, not inside a later fit's frozen call (step.py)
     return FitResult(status, message, {fp.name: run.latents.estimate(fp.key) for fp in run.problem.fitted},
                      report, folder.path if folder else None, run.problem.fitted)
 

@@ -26,6 +26,10 @@ import numpy as np
 
 CHECKPOINT_NAME = "state.npz"
 FORMAT_VERSION = 2
+#: At most about this many history entries in a report (and twice as many, plus the recent ones, in memory and
+#: in the checkpoint): one dict per step would grow a long fit's memory and the report rewritten at every
+#: checkpoint without bound (docs/performance.md).
+HISTORY_POINTS = 2000
 
 
 class FitError(RuntimeError):
@@ -50,6 +54,11 @@ class FitState:
     #: (step, seconds, parameter, resolution) at every ladder change, for the charts.
     level_changes: list = field(default_factory=list)
 
+    def compact(self, recent: int):
+        """Thin the history once it is long, keeping the last ``recent`` entries whole (the guards read them)."""
+        if len(self.history) > 2 * HISTORY_POINTS + recent:
+            self.history = thinned(self.history[:-recent]) + self.history[-recent:]
+
     def to_json(self) -> dict:
         return asdict(self)
 
@@ -61,6 +70,25 @@ class FitState:
             raise FitError(f"{path}: damaged checkpoint (no {', '.join(sorted(missing))}); "
                            "start again without --resume")
         return cls(**{k: data[k] for k in names})
+
+
+def thinned(history: list, points: int = HISTORY_POINTS) -> list:
+    """At most about ``points`` entries of ``history``, evenly spaced, and its last one. Half the budget goes to
+    the entries carrying a map error or a held-out loss (every few steps only), so that their curves keep
+    their points too."""
+    if len(history) <= points + 1:
+        return list(history)
+
+    def even(indices: list, count: int) -> list:
+        if len(indices) <= count:
+            return indices
+        return [indices[i] for i in np.unique(np.linspace(0, len(indices) - 1, count).round().astype(int))]
+
+    marked = [i for i, h in enumerate(history) if "map_error" in h or "held_out_loss" in h]
+    plain = [i for i, h in enumerate(history) if not ("map_error" in h or "held_out_loss" in h)]
+    kept_marked = even(marked, points // 2)
+    keep = set(kept_marked) | set(even(plain, points - len(kept_marked))) | {len(history) - 1}
+    return [history[i] for i in sorted(keep)]
 
 
 def fsync_dir(folder: Path):
@@ -146,4 +174,4 @@ def check_arrays(path, fitted, meta: dict, arrays: dict):
                 raise FitError(f"{path}: {name} holds non-finite values; start again without --resume")
 
 
-__all__ = ["FitState", "FitError", "write_checkpoint", "read_checkpoint", "check_arrays", "CHECKPOINT_NAME"]
+__all__ = ["FitState", "FitError", "thinned", "HISTORY_POINTS", "write_checkpoint", "read_checkpoint", "check_arrays", "CHECKPOINT_NAME"]

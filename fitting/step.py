@@ -8,15 +8,28 @@ residual's and the L2 gradient stays unbiased), backpropagates the loss to the
 leaves and carries the gradient through each mapping to its latent (Dr.Jit's
 chain rule, no host copy). One view's graph is alive at a time.
 
-That per-view body can be *frozen* (``dr.freeze``): its kernels recorded once
-and replayed on later steps without tracing Python again. The seed is an opaque
+The render, loss and backward pass to the leaves can be *frozen* (``dr.freeze``,
+on by default: ``fitting.optimize.FROZEN``): their kernels recorded once and
+replayed on later steps without tracing Python again. Putting the leaves into
+the scene stays outside the recording: with Dr.Jit 1.5.0, a texture's
+``parameters_changed`` recorded inside it crashed a fit whose map had its
+texture's own resolution. The seed is an opaque
 ``UInt32`` and the view's sensor and target are arguments, so a new seed, view
 or learning rate replays the same recording; a ladder level changes the maps'
-shapes and gets its own recording. It is off by default (``fitting.optimize.FROZEN``):
-with Dr.Jit 1.5.0 a second frozen fit of a map in one process corrupted the
-heap (docs/performance.md).
+shapes and gets its own recording.
+
+The recordings must die outside any frozen call. A frozen function holds the
+bound method ``self._body``, which holds ``self``, which holds the recordings:
+a reference cycle, freed only by Python's cyclic collector, at whatever
+allocation triggers it. Measured with Dr.Jit 1.5.0: when that happened inside
+the *next* fit's frozen call, the heap was corrupted (a segfault in a JIT
+kernel, "malloc(): invalid next size"). So ``release()`` drops them explicitly
+(the fit calls it when it ends), and a first recording collects any stale
+cycle before it starts (docs/performance.md).
 """
 from __future__ import annotations
+
+import gc
 
 import numpy as np
 
@@ -37,48 +50,73 @@ def step_views(seed: int, step: int, count: int, per_step: int) -> list[int]:
 
 
 class ViewLoss:
-    """The per-view body of a step, for one problem: ``(latents, target, sensor, seed) -> (loss, gradients)``."""
+    """The per-view body of a step, for one problem: ``(latents, target, sensor, seed) -> (loss, gradients)``.
+
+    Three parts: the latents' mappings to leaves put into the scene (traced: a few small kernels), the render,
+    loss and backward pass to the leaves (frozen: where nearly all the tracing is), and the chain from the
+    leaves' gradients to the latents (traced)."""
 
     def __init__(self, problem, loss_fn, spp: int, frozen: bool = True):
         self.problem, self.loss_fn, self.spp, self.frozen = problem, loss_fn, spp, frozen
         self._recordings = {}
 
-    def function(self, scene, latents: dict, *args):
-        """The body, frozen once per set of latent shapes (one recording per ladder level): a replay at other
-        shapes would read a texture with the old resolution baked into its kernels."""
+    def function(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
+        values, leaves = self._leaves(latents)
+        # Outside the recording: a texture's ``parameters_changed`` inside it crashed a fit (a map fitted at
+        # its texture's own resolution, Dr.Jit 1.5.0, docs/performance.md).
+        self.problem.put(leaves, widths)
+        loss, grads = self._render_backward(latents)(scene, leaves, target, sensor, seed, weight)
+        return loss, self._chain(latents, values, grads)
+
+    def _render_backward(self, latents: dict):
+        """The render-to-leaf-gradient body, frozen once per set of latent shapes (one recording per ladder
+        level): a replay at other shapes would read a texture with the old resolution baked into its kernels."""
         if not self.frozen:
-            return self._body(scene, latents, *args)
+            return self._body
         shapes = tuple((key, tuple(value.shape)) for key, value in latents.items())
         if shapes not in self._recordings:
+            if not self._recordings:
+                gc.collect()  # a stale recording of an earlier fit must not be freed inside this one's (see above)
             # ``state_fn``: the recording belongs to this problem (two fits in one process must never share one:
             # seen, a second fit replayed kernels bound to the first one's freed scene and crashed).
             owner = id(self)
             self._recordings[shapes] = dr.freeze(self._body, warn_after=50, state_fn=lambda *a, **k: (owner,))
-        return self._recordings[shapes](scene, latents, *args)
+        return self._recordings[shapes]
+
+    def release(self):
+        """Drop the recordings now, outside any frozen call (see the module docstring); a later call re-records."""
+        self._recordings.clear()
 
     @property
     def recordings(self) -> int:
         """How many times the frozen bodies were recorded (the rest of the calls replayed)."""
         return sum(f.n_recordings for f in self._recordings.values())
 
-    def _body(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
-        # The scene is an argument (not reached through ``self``) so that a frozen call traverses its variables.
-        problem = self.problem
+    def _leaves(self, latents: dict) -> tuple[dict, dict]:
+        """Each latent's scene value (attached to the latent) and a detached, gradient-tracking copy of it."""
         values, leaves = {}, {}
-        for fp in problem.fitted:
+        for fp in self.problem.fitted:
             value = fp.scene_value(fp.mapping.forward(latents[fp.key]))
             leaf = dr.detach(value)
             dr.enable_grad(leaf)
             values[fp.key], leaves[fp.key] = value, leaf
-        problem.put(leaves, widths)
-        image = mi.render(scene, problem.params, sensor=sensor, seed=seed, spp=self.spp)
+        return values, leaves
+
+    def _body(self, scene, leaves: dict, target, sensor, seed, weight):
+        # The scene is an argument (not reached through ``self``) so that a frozen call traverses its variables.
+        image = mi.render(scene, self.problem.params, sensor=sensor, seed=seed, spp=self.spp)
         loss = self.loss_fn(image, target) * weight
         dr.backward(loss)
+        return dr.detach(loss), {key: dr.grad(leaf) for key, leaf in leaves.items()}
+
+    @staticmethod
+    def _chain(latents: dict, values: dict, grads: dict) -> dict:
+        """Carry the leaves' gradients through each mapping to its latent (Dr.Jit's chain rule)."""
         for key, value in values.items():
-            dr.set_grad(value, dr.grad(leaves[key]))
+            dr.set_grad(value, grads[key])
             dr.enqueue(dr.ADMode.Backward, value)
         dr.traverse(dr.ADMode.Backward)
-        return dr.detach(loss), {key: dr.grad(latents[key]) for key in latents}
+        return {key: dr.grad(latents[key]) for key in latents}
 
 
 def render_loss(problem, latents, views, spp: int, seed: int, step: int, loss_fn, view_loss: ViewLoss | None = None):

@@ -1,0 +1,70 @@
+"""The frozen step (fitting/step.py): safe to run twice in a process, and the same fit as the traced step.
+
+Each check runs in a subprocess: a heap corruption must fail this test, not
+take the test session down with it.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+
+SCRIPT = r"""
+import json, sys
+sys.path.insert(0, {root!r}); sys.path.insert(0, {fixtures!r})
+import materials
+from fitting import fit, optimize
+from fit_fixtures import make_config, sphere_scene, stripes
+
+def one(frozen, start, top):
+    optimize.FROZEN = frozen
+    recordings = []
+    config = make_config(sphere_scene(stripes()), ["roughness"], iterations=8, start_resolution=start,
+                         max_resolution=top)
+    result = fit(config, hooks=(lambda run: recordings.append(run.view_loss.recordings),))
+    return {{"status": result.status, "map": result.maps["roughness"].ravel().tolist(),
+            "loss": [h["loss"] for h in result.report["history"]], "recordings": recordings}}
+
+runs = {{}}
+# A map at its texture's own resolution (16², once a crash inside the recording), then a two-level ladder
+# (4 -> 8: two recordings), then the same again: two frozen fits of a map in one process, and a third.
+for name, start, top in (("at16", 16, 16), ("ladder", 4, 8), ("ladder_again", 4, 8)):
+    runs[name] = one(True, start, top)
+runs["at16_traced"] = one(False, 16, 16)
+runs["ladder_traced"] = one(False, 4, 8)
+print("RESULT" + json.dumps(runs))
+"""
+
+
+def run_script():
+    code = SCRIPT.format(root=str(ROOT), fixtures=str(ROOT / "tests" / "fitting"))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, PYTHONFAULTHANDLER="1"))
+    assert done.returncode == 0, f"exit {done.returncode}:\n{done.stderr[-3000:]}"
+    line = next(line for line in done.stdout.splitlines() if line.startswith("RESULT"))
+    return json.loads(line[len("RESULT"):])
+
+
+def test_frozen_fits_run_twice_and_match_the_traced_fit():
+    runs = run_script()
+    for name, run in runs.items():
+        assert run["status"] == "completed", name
+    # Recorded at a level's start only (Dr.Jit records a level twice when its first replay's dry run needs
+    # sizes it did not know): a new seed, view or learning rate every step replays the recording.
+    at16 = runs["at16"]["recordings"]
+    assert at16[0] <= 2 and at16[-1] == at16[0], f"re-recorded during the fit: {at16}"
+    ladder = runs["ladder"]["recordings"]
+    assert ladder[-1] <= 4 and ladder[-1] == ladder[len(ladder) // 2 + 1], f"re-recorded within a level: {ladder}"
+    assert runs["at16_traced"]["recordings"][-1] == 0
+    # Replays compute what tracing computes (up to float rounding in a different kernel split).
+    for frozen, traced in (("at16", "at16_traced"), ("ladder", "ladder_traced"), ("ladder_again", "ladder_traced")):
+        np.testing.assert_allclose(runs[frozen]["map"], runs[traced]["map"], atol=2e-4,
+                                   err_msg=f"{frozen} differs from {traced}")
+        np.testing.assert_allclose(runs[frozen]["loss"], runs[traced]["loss"], rtol=1e-3,
+                                   err_msg=f"{frozen}'s losses differ from {traced}'s")
+    # And the fit moved: a test of equal numbers must not pass on maps that never left their start.
+    assert np.ptp(runs["ladder"]["map"]) > 1e-3
