@@ -162,8 +162,9 @@ def run_case(name, case, quick: bool):
     t = time.perf_counter()
     base = baseline_fit(config_from_dict(table), seconds)
     print(f"baseline: {base['steps']} steps in {base['seconds']:.1f} s")
+    # Map errors are in the history every few steps only (fitting.optimize.METRICS_EVERY).
     ours_hist = [{"t": 0.0, "map_error": {n: p.get("rmse_initial") for n, p in ours.report["params"].items()}}] \
-        + ours.report["history"]
+        + [h for h in ours.report["history"] if "map_error" in h]
     record = {"title": case["title"], "seconds": seconds, "params": {}}
     for pname, p in ours.report["params"].items():
         if "rmse_seen" not in p:
