@@ -1,7 +1,7 @@
 """The frozen step (fitting/step.py): safe to run twice in a process, and the same fit as the traced step.
 
 Each check runs in a subprocess: a heap corruption must fail this test, not
-take the test session down with it.
+take the whole test run down with it.
 """
 import json
 import os
