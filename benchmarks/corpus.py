@@ -1,0 +1,309 @@
+"""The corpus benchmark (issue 9): every case of ``benchmarks/corpus_cases.py`` with the method's defaults,
+against the tutorial loop at equal time.
+
+A case sets only its scene, its views, the fitted parameters and the budget; this runner adds nothing
+but the budget (``fit.seconds``, an iteration cap that the budget always reaches first, and no progress
+bar). Each case is fitted with ``fitting.fit`` into its own folder under ``--out`` (maps, report.json,
+renders), then the tutorial loop (``fitting.baseline.baseline_fit``) runs for the same seconds on the
+same problem: scene, cameras, targets and metric.
+
+Per case and fitted parameter it reports: the map RMSE at the start, pbrfit's RMSE over the seen texels
+and over the identifiable ones, the identifiable fraction, the calibration, the chosen model, the
+seconds, the tutorial loop's RMSE at equal time and the ratio (tutorial / pbrfit). The identifiable
+fields, the calibration and the model come from ``report.json`` where the fitter writes them
+(``identifiable_fraction``, ``rmse_identifiable``, ``calibration``, ``model``); where it does not, the
+table says ``n/a``. It prints the table, and writes ``docs/results/corpus.json`` (after every case, so
+an interrupted run keeps what it measured) and ``docs/results/corpus.png`` (per case: start, pbrfit
+and tutorial errors).
+
+    python benchmarks/corpus.py [--cases atlas,dark,...] [--seconds 20] [--out benchmarks/out/corpus]
+                                [--results docs/results] [--list]
+
+A case whose asset is absent is skipped with a note; a case that fails is recorded with its one-line
+error and the run goes on.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import materials  # noqa: E402,F401  (first: libLLVM and the variant)
+
+import corpus_cases  # noqa: E402
+
+RESULTS = ROOT / "docs" / "results"
+OUT = ROOT / "benchmarks" / "out" / "corpus"
+
+#: The issue's targets (2-core CPU, 120 s per case).
+TARGETS = {"rmse_identifiable": 0.05, "identifiable_fraction": 0.70, "calibration": 0.90, "ratio": 3.0}
+#: An iteration cap far above what any budget here reaches: the seconds end every fit.
+ITERATIONS = 1_000_000
+
+
+class UsageError(Exception):
+    """A mistake on the command line: one line, exit status 2."""
+
+
+# ---------------------------------------------------------------- one case
+def case_table(case: dict, seconds: float) -> dict:
+    """The case's config with the budget added, and nothing else."""
+    table = {name: dict(value) for name, value in case["config"].items()}
+    table["fit"].update(seconds=float(seconds), iterations=ITERATIONS, progress=False)
+    return table
+
+
+def number(value):
+    """A finite float, or None (absent, not a number, NaN)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+def calibration_of(entry: dict):
+    """The share of seen texels within 2 sigma of the truth, as the fitter reports it (a number, or a table
+    holding one), or None."""
+    value = entry.get("calibration")
+    if isinstance(value, dict):
+        for key in ("within_2sigma", "fraction_within_2sigma", "coverage_2sigma", "fraction", "value"):
+            if number(value.get(key)) is not None:
+                return number(value[key])
+        return None
+    return number(value)
+
+
+def model_of(entry: dict):
+    """The model the fitter chose for this parameter (a name, or a table naming it), or None."""
+    value = entry.get("model")
+    if isinstance(value, dict):
+        for key in ("chosen", "name", "model", "kind"):
+            if isinstance(value.get(key), str):
+                return value[key]
+        return None
+    return value if isinstance(value, str) else None
+
+
+def param_record(entry: dict, baseline_rmse) -> dict:
+    """One fitted parameter's figures: pbrfit's from its report entry, the tutorial loop's final error."""
+    start, ours = number(entry.get("rmse_initial")), number(entry.get("rmse_seen"))
+    base = number(baseline_rmse)
+    return {"rmse_initial": start, "rmse_seen": ours,
+            "rmse_identifiable": number(entry.get("rmse_identifiable")),
+            "identifiable_fraction": number(entry.get("identifiable_fraction")),
+            "calibration": calibration_of(entry), "model": model_of(entry), "kind": entry.get("kind"),
+            "seen_fraction": number(entry.get("seen_fraction")),
+            "rmse_resolved": number(entry.get("rmse_resolved")),
+            "resolved_fraction": number(entry.get("resolved_fraction")),
+            "offset_invariant": bool(entry.get("offset_invariant")), "ladder": entry.get("ladder"),
+            "baseline_rmse": base,
+            "ratio": base / ours if base is not None and ours else None,
+            "above_start": bool(ours is not None and start is not None and ours > start)}
+
+
+def run_case(name: str, case: dict, seconds: float, out: Path) -> dict:
+    """Fit one case with pbrfit and with the tutorial loop, each for ``seconds``; return its record."""
+    from fitting import config_from_dict, fit
+    from fitting.baseline import baseline_fit
+
+    table = case_table(case, seconds)
+    print(f"\n== {name}: {case['title']} ({seconds:g} s per method)", flush=True)
+    t0 = time.perf_counter()
+    ours = fit(config_from_dict(table), out / name, overwrite=True)
+    report = ours.report
+    setup = time.perf_counter() - t0 - report["seconds"]
+    print(f"pbrfit: {ours.status}, {report['iterations']} steps in {report['seconds']:.1f} s "
+          f"(set-up, targets, compile and outputs {setup:.1f} s)", flush=True)
+    base = baseline_fit(config_from_dict(table), seconds)
+    print(f"tutorial loop: {base['steps']} steps in {base['seconds']:.1f} s", flush=True)
+    params = {pname: param_record(entry, base["final"].get(pname))
+              for pname, entry in report["params"].items() if "rmse_seen" in entry}
+    psnr = [v for v in report.get("held_out_psnr", {}).values() if number(v) is not None]
+    return {"title": case["title"], "kind": case["kind"], "config": _printable(case["config"]),
+            "seconds": seconds, "status": ours.status, "message": ours.message,
+            "pbrfit": {"steps": report["iterations"], "seconds": report["seconds"],
+                       "held_out_psnr": sum(psnr) / len(psnr) if psnr else None},
+            "baseline": {"steps": base["steps"], "seconds": base["seconds"]},
+            "folder": str(out / name), "params": params}
+
+
+def _printable(config: dict) -> dict:
+    """The case's config as JSON can hold it (a scene function by its name)."""
+    def clean(value):
+        if callable(value):
+            return f"<{getattr(value, '__qualname__', 'function')}>"
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(v) for v in value]
+        return value
+    return clean(config)
+
+
+# ---------------------------------------------------------------- the table
+def _fmt(value, digits: int = 3, percent: bool = False) -> str:
+    if value is None:
+        return "n/a"
+    return f"{100 * value:.0f}%" if percent else f"{value:.{digits}f}"
+
+
+COLUMNS = ("case", "param", "start", "seen", "identifiable", "ident. %", "calib.", "model", "seconds",
+           "tutorial", "ratio", "")
+
+
+def table_rows(records: dict) -> list[tuple]:
+    rows = []
+    for name, rec in records.items():
+        if "error" in rec:
+            rows.append((name, "-", "failed: " + rec["error"][:60], *[""] * 9))
+            continue
+        for pname, p in rec["params"].items():
+            flags = []
+            if p["above_start"]:
+                flags.append("above start")
+            if rec["status"] != "completed":
+                flags.append(rec["status"])
+            rows.append((name, pname, _fmt(p["rmse_initial"]), _fmt(p["rmse_seen"]), _fmt(p["rmse_identifiable"]),
+                         _fmt(p["identifiable_fraction"], percent=True), _fmt(p["calibration"], percent=True),
+                         p["model"] or "n/a", f"{rec['pbrfit']['seconds']:.0f}", _fmt(p["baseline_rmse"]),
+                         _fmt(p["ratio"], 1) + ("x" if p["ratio"] is not None else ""), ", ".join(flags)))
+    return rows
+
+
+def print_table(records: dict):
+    rows = [COLUMNS] + table_rows(records)
+    widths = [max(len(str(r[i])) for r in rows) for i in range(len(COLUMNS))]
+    for i, row in enumerate(rows):
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
+        if i == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def markdown_table(records: dict) -> str:
+    """The table as Markdown (for docs/fitting.md)."""
+    lines = ["| " + " | ".join(c or "note" for c in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in table_rows(records)]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- the chart
+def chart(records: dict, path: Path, seconds_note: str):
+    """Per case and parameter, three bars: the error at the start, pbrfit's and the tutorial loop's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [(f"{name}: {pname}", p) for name, rec in records.items() if "params" in rec
+            for pname, p in rec["params"].items()]
+    if not rows:
+        return
+    fig, ax = plt.subplots(figsize=(9, 0.42 * len(rows) + 1.6))
+    y = np.arange(len(rows))[::-1]
+    for offset, key, label, colour in ((0.27, "rmse_initial", "start", "#bbbbbb"),
+                                       (0.0, "rmse_seen", "pbrfit", "C0"),
+                                       (-0.27, "baseline_rmse", "tutorial loop, equal time", "C1")):
+        values = [p[key] if p[key] is not None else 0.0 for _, p in rows]
+        ax.barh(y + offset, values, height=0.26, color=colour, label=label)
+    ax.axvline(TARGETS["rmse_identifiable"], color="k", lw=0.8, ls=":", label="target 0.05")
+    ax.set_yticks(y, [label for label, _ in rows], fontsize=7)
+    ax.set_xlabel("map RMSE over seen texels (heights: mean removed, over their range)")
+    ax.set_title(f"pbrfit corpus: every case with the method's defaults ({seconds_note})", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- the run
+def choose_cases(names: str | None) -> list[str]:
+    known = list(corpus_cases.cases())
+    if not names:
+        return known
+    chosen = [n.strip() for n in names.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in known]
+    if unknown or not chosen:
+        raise UsageError(f"--cases: no case {unknown[0]!r}; the cases are: {', '.join(known)}" if unknown
+                         else "--cases: name at least one case")
+    return chosen
+
+
+def write_results(results: Path, data: dict, records: dict):
+    results.mkdir(parents=True, exist_ok=True)
+    tmp = results / "corpus.json.tmp"
+    tmp.write_text(json.dumps(data, indent=1, default=str, allow_nan=False))
+    tmp.replace(results / "corpus.json")
+    note = (f"{data['seconds_per_case']:g} s per case and method" if data["seconds_per_case"] is not None
+            else "each case's own budget") + f", {data['machine']}"
+    chart(records, results / "corpus.png", note)
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--cases", help="comma-separated case names (default: all)")
+    parser.add_argument("--seconds", type=float, help=f"budget per case and method (default {corpus_cases.SECONDS:g})")
+    parser.add_argument("--out", default=str(OUT), help="the fits' output folders (one per case)")
+    parser.add_argument("--results", default=str(RESULTS), help="where corpus.json and corpus.png go")
+    parser.add_argument("--list", action="store_true", help="list the cases and exit")
+    args = parser.parse_args(argv)
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")
+    return args
+
+
+def main(argv=None) -> int:
+    try:
+        args = parse(argv)
+        names = choose_cases(args.cases)
+    except UsageError as error:
+        print(f"pbrfit: error: {error}", file=sys.stderr)
+        return 2
+    if args.list:
+        for name, build in corpus_cases.cases().items():
+            case = build()
+            print(f"{name:34s} {case['title'] if case else '(asset absent: skipped)'}")
+        return 0
+    import mitsuba as mi
+
+    seconds = args.seconds or corpus_cases.SECONDS
+    machine = f"{os.cpu_count()}-core CPU ({platform.processor() or platform.machine()}), {mi.variant()}"
+    command = "python benchmarks/corpus.py" + "".join(
+        f" {flag} {value}" for flag, value in (("--cases", args.cases), ("--seconds", args.seconds)) if value)
+    records, skipped = {}, []
+    data = {"benchmark": "corpus", "command": command, "machine": machine, "mitsuba": mi.__version__,
+            "seconds_per_case": seconds, "full_budget": corpus_cases.SECONDS, "targets": TARGETS,
+            "skipped": skipped, "cases": records}
+    for name in names:
+        case = corpus_cases.cases()[name]()
+        if case is None:
+            skipped.append(name)
+            print(f"\n== {name}: skipped (shared asset missing)", flush=True)
+            continue
+        try:
+            records[name] = run_case(name, case, seconds, Path(args.out))
+        except Exception as error:  # noqa: BLE001  (one failing case must not lose the others' figures)
+            first = " ".join(str(error).split()) or type(error).__name__
+            records[name] = {"title": case["title"], "kind": case["kind"], "error": f"{type(error).__name__}: {first}"}
+            print(f"{name}: failed: {records[name]['error']}", flush=True)
+        write_results(Path(args.results), data, records)
+    print()
+    print_table(records)
+    if skipped:
+        print(f"skipped (asset missing): {', '.join(skipped)}")
+    print(f"\nmachine: {machine}; wrote {Path(args.results) / 'corpus.json'} and corpus.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
