@@ -217,7 +217,7 @@ def chart(records: dict, path: Path, seconds_note: str):
     ax.axvline(TARGETS["rmse_identifiable"], color="k", lw=0.8, ls=":", label="target 0.05")
     ax.set_yticks(y, [label for label, _ in rows], fontsize=7)
     ax.set_xlabel("map RMSE over seen texels (heights: mean removed, over their range)")
-    ax.set_title(f"pbrfit corpus: every case with the method's defaults ({seconds_note})", fontsize=9)
+    ax.set_title(f"pbrfit corpus, every case with the method's defaults\n{seconds_note}", fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
@@ -244,9 +244,13 @@ def write_results(results: Path, data: dict, records: dict):
     tmp = results / "corpus.json.tmp"
     tmp.write_text(json.dumps(data, indent=1, default=str, allow_nan=False))
     tmp.replace(results / "corpus.json")
-    note = (f"{data['seconds_per_case']:g} s per case and method" if data["seconds_per_case"] is not None
-            else "each case's own budget") + f", {data['machine']}"
-    chart(records, results / "corpus.png", note)
+    write_chart(results, data)
+
+
+def write_chart(results: Path, data: dict):
+    """``corpus.png`` from a run's record (``data`` as in corpus.json)."""
+    note = f"{data['seconds_per_case']:g} s per case and method, {data['machine']}"
+    chart(data["cases"], results / "corpus.png", note)
 
 
 def parse(argv):
