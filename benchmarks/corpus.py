@@ -132,11 +132,29 @@ def run_case(name: str, case: dict, seconds: float, out: Path) -> dict:
             "pbrfit": {"steps": report["iterations"], "seconds": report["seconds"],
                        "held_out_psnr": sum(psnr) / len(psnr) if psnr else None},
             "baseline": {"steps": base["steps"], "seconds": base["seconds"]},
-            "folder": str(out / name), "params": params}
+            "folder": portable(str((out / name).resolve())), "params": params}
+
+
+def portable(value):
+    """``value`` with this machine's paths written relative: ``<assets>/...`` under the shared assets,
+    relative to the repository under it (so the record reads the same on any checkout)."""
+    from scenes.assets import assets_dir
+
+    if isinstance(value, dict):
+        return {k: portable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [portable(v) for v in value]
+    if isinstance(value, str):
+        assets = assets_dir()
+        for root, name in ((assets, "<assets>"), (ROOT, None)):
+            if root is not None and value.startswith(str(root) + os.sep):
+                rest = value[len(str(root)) + 1:]
+                return f"{name}/{rest}" if name else rest
+    return value
 
 
 def _printable(config: dict) -> dict:
-    """The case's config as JSON can hold it (a scene function by its name)."""
+    """The case's config as JSON can hold it (a scene function by its name, paths made portable)."""
     def clean(value):
         if callable(value):
             return f"<{getattr(value, '__qualname__', 'function')}>"
@@ -145,7 +163,7 @@ def _printable(config: dict) -> dict:
         if isinstance(value, (list, tuple)):
             return [clean(v) for v in value]
         return value
-    return clean(config)
+    return portable(clean(config))
 
 
 # ---------------------------------------------------------------- the table
