@@ -157,6 +157,8 @@ def run_case(name, case, quick: bool):
     print(f"\n== {name}: {case['title']}, {seconds:.0f} s per method")
     t = time.perf_counter()
     ours = fit(config_from_dict(table))
+    if ours.status != "completed":
+        print(f"pbrfit: {ours.status}: {ours.message}")
     print(f"pbrfit: {ours.report['iterations']} steps in {ours.report['seconds']:.1f} s "
           f"(setup + targets + compile {time.perf_counter() - t - ours.report['seconds']:.1f} s)")
     t = time.perf_counter()
