@@ -59,9 +59,11 @@ from .step import ViewLoss, render_loss, step_views
 
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
-#: Record the step's render and backward pass once and replay them (fitting/step.py; measured faster,
-#: docs/performance.md). ``PBRFIT_FREEZE=0`` traces every step instead.
-FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"
+#: Record the step's render and backward pass once and replay them (fitting/step.py; 2.15x a forward render
+#: against 2.86x traced, docs/performance.md). Off by default: measured on the course's metalness sphere, a
+#: frozen fit's loss jumped 20x after about 1700 replays (the guard stopped it at step 1705 and 1912 in two
+#: runs) where the traced fit ran 1884 steps to 0.082; ``PBRFIT_FREEZE=1`` turns it on for experiments.
+FROZEN = os.environ.get("PBRFIT_FREEZE", "0") == "1"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
 

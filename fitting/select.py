@@ -118,7 +118,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     views carry no evidence and the parameter is held at its start."""
     no_evidence = {}
     for fp in problem.fitted:
-        if constant_sigma is not None and fp.key in constant_sigma:
+        # A parameter seen only through its differences (a height) has an invisible constant direction by
+        # definition: it says nothing about the evidence for its relief.
+        if constant_sigma is not None and fp.key in constant_sigma and not fp.offset_invariant:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
     candidates = {}
@@ -126,7 +128,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         answer = np.asarray(answers[fp.key], np.float64)
         start = start_like(problem, fp, answer.shape)
         entry = {"map": answer, "held": start}
-        if fp.kind == "map":
+        if fp.kind == "map" and not fp.offset_invariant:  # a constant height is the flat start itself
             const = information_weighted_constant(answer, sigma[fp.key], fp.channels)
             entry["constant"] = np.broadcast_to(const, answer.shape).copy()
         else:
