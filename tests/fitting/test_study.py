@@ -158,7 +158,7 @@ def test_a_broken_cell_is_recorded_as_failed_and_the_others_finish(tmp_path):
     studies.run_study(path, tmp_path / "out", workers=2, progress=False)
     table = pd.read_parquet(tmp_path / "out" / "results.parquet").set_index(["scene.options.count", "fit.lr"])
     assert table.loc[(2, 0.05), "status"] == "completed"
-    assert table.loc[(1, 0.05), "status"] == "error" and "count must be at least 2" in table.loc[(1, 0.05), "message"]
+    assert table.loc[(1, 0.05), "status"] == "error" and "count: must be a whole number in [2, 32]" in table.loc[(1, 0.05), "message"]
     for count in (1, 2):
         assert table.loc[(count, -1.0), "status"] == "error"
         assert "fit.lr must be a positive number" in table.loc[(count, -1.0), "message"]
