@@ -8,31 +8,11 @@ import materials  # noqa: F401
 import mitsuba as mi
 
 from fitting import FitError, config_from_dict, fit
-from fitting import losses, optimize
+from fitting import losses
 from fitting.views import splat_counts, uv_observations
 from scenes.images import bitmap_texture
 
-
-def sphere_scene(roughness=0.3, bsdf="principled"):
-    """A sphere under the procedural sky; roughness a float (a `.value` parameter) or an (h, w) map."""
-    rough = bitmap_texture(np.asarray(roughness, np.float32)[..., None], "linear", 1) \
-        if np.ndim(roughness) == 2 else float(roughness)
-    if bsdf == "roughconductor":
-        material = {"type": "roughconductor", "material": "Au", "alpha": rough}
-    else:
-        material = {"type": "principled", "base_color": {"type": "rgb", "value": [0.8, 0.6, 0.3]},
-                    "metallic": 1.0, "roughness": rough}
-    return {"ball": {"type": "sphere", "bsdf": material}}
-
-
-def make_config(scene, params, res=16, views=4, iterations=30, **fit_options):
-    fit_table = {"params": params, "iterations": iterations, "spp": 2, "views_per_step": 2, "progress": False,
-                 "checkpoint_every": 2, "seed": 3}
-    fit_table.update(fit_options)
-    return config_from_dict({
-        "scene": {"scene_dict": scene, "environment": "sky", "max_depth": 2},
-        "target": {"views": views, "resolution": res, "spp": 32, "held_out": 1, "elevation": [0, 40]},
-        "fit": fit_table})
+from fit_fixtures import make_config, sphere_scene, stripes  # noqa: E402
 
 
 def test_whole_loss_gradient_matches_finite_differences():
@@ -77,12 +57,6 @@ def test_constant_roughness_is_recovered():
     assert abs(value - 0.3) < 0.02, f"fitted roughness {value:.3f}, truth 0.3"
     err = result.report["params"]["roughness"]
     assert err["rmse_seen"] < 0.02 and err["rmse_initial"] > 0.25
-
-
-def stripes(n=16):
-    m = np.full((n, n), 0.25, np.float32)
-    m[:, n // 2:] = 0.6
-    return m
 
 
 def test_resume_after_interruption_equals_uninterrupted(tmp_path):
