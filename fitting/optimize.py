@@ -48,7 +48,6 @@ from .latents import Latents
 from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
                       write_side_by_side, write_truth_and_error, write_uncertainty)
-from .params import file_name
 from .problem import Problem
 from .resample import level_for
 from .select import select_models

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .params import file_name
-from .state import CHECKPOINT_NAME, FitError, fsync_dir
+from .state import CHECKPOINT_NAME, FitError
 
 LOCK_NAME = ".pbrfit.lock"
 

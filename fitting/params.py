@@ -15,7 +15,6 @@ being optimised live in ``fitting.latents.Latents``.
 """
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass, field
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-import drjit as dr
 import mitsuba as mi
 
 from .config import ConfigError, FitConfig

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-import mitsuba as mi
 
 from .resample import resize
 
