@@ -126,10 +126,11 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     for fp in problem.fitted:
         answer = np.asarray(answers[fp.key], np.float64)
         start = start_like(problem, fp, answer.shape)
-        entry = {"map": answer, "held": start}
-        if fp.kind == "map" and not fp.offset_invariant:  # a constant height is the flat start itself
-            const = information_weighted_constant(answer, sigma[fp.key], fp.channels)
-            entry["constant"] = np.broadcast_to(const, answer.shape).copy()
+        if fp.kind == "map":
+            entry = {"map": answer, "held": start}
+            if not fp.offset_invariant:  # a constant height is the flat start itself
+                const = information_weighted_constant(answer, sigma[fp.key], fp.channels)
+                entry["constant"] = np.broadcast_to(const, answer.shape).copy()
         else:
             entry = {"constant": answer, "held": start}
         candidates[fp.key] = entry

@@ -80,3 +80,17 @@ def test_a_detailed_maps_sigma_is_calibrated_on_its_seen_texels():
     assert p["model"] == "map"
     assert p["calibration"] >= 0.75, p
     assert 0 < p["identifiable_fraction"] <= 1 and p["rmse_identifiable"] <= p["rmse_seen"] + 1e-9
+
+
+def test_a_height_map_is_judged_as_a_map_or_held_never_as_a_constant():
+    """A height is seen only through its differences: its candidates are the fitted relief and the flat start,
+    and the analysis runs through (no warning that it failed)."""
+    scene = sphere_scene(0.4)
+    scene["ball"]["bsdf"] = {"type": "bump", "height": bitmap_texture(stripes()[..., None], "linear", 1),
+                             "bsdf": scene["ball"]["bsdf"]}
+    result = fit(make_config(scene, ["height"], res=24, views=4, iterations=20, spp=4, start_resolution=8,
+                             max_resolution=8))
+    p = result.report["params"]["height"]
+    assert p["model"] in ("map", "held") and "constant" not in p["evidence"], p
+    assert not any("failed" in w for w in result.report["warnings"]), result.report["warnings"]
+    assert "sigma_median" in p
