@@ -23,7 +23,6 @@ import os
 import platform
 import statistics
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,16 +34,10 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
+from step_throughput import timed  # noqa: E402  (one synchronised timer for both benchmarks)
+
 SIZES = (64, 256, 1024, 2048)
 LOOKUPS = 128 * 128 * 8 * 3
-
-
-def timed(fn) -> float:
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    fn()
-    dr.sync_thread()
-    return time.perf_counter() - t0
 
 
 def gather_backward(texels: int, mode) -> float:
