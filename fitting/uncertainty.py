@@ -49,7 +49,6 @@ IDENTIFIABLE_SIGMA = 0.05
 @dataclass
 class Uncertainty:
     sigma: dict  # key -> sigma (physical units), shaped like the answer: everything the answer may be off by
-    posterior: dict  # key -> the statistical part alone (variance): what the views and the prior determine
     constant_sigma: dict  # key -> (C,): sigma of one value per channel for the whole parameter (its own curvature)
     constant_information: dict  # key -> (C,): that sigma from the views' information alone (no distance term)
     noise_variance: float  # s², per pixel channel
@@ -180,12 +179,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     total = residual / max(count, 1)
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
-    sigma, posteriors, constant, information = {}, {}, {}, {}
+    sigma, constant, information = {}, {}, {}
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
         posterior = 1.0 / (jtj / noise + 12.0 / span ** 2)
-        posteriors[fp.key] = posterior
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
@@ -207,8 +205,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         information[fp.key] = np.sqrt(1.0 / (jtj_c / noise + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
-            posteriors[fp.key] = 1.0 / (jtj_c / noise + 12.0 / span ** 2)
-    return Uncertainty(sigma, posteriors, constant, information, noise, time.perf_counter() - t0)
+    return Uncertainty(sigma, constant, information, noise, time.perf_counter() - t0)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
