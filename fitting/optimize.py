@@ -165,17 +165,13 @@ class FitRun:
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
-        chosen, selection = select_models(self.problem, estimates, found.sigma, max(16, 4 * self.settings.spp),
-                                          found.constant_information)
-        self.sigma = {}
-        for fp in self.problem.fitted:
-            sigma = np.asarray(found.sigma[fp.key], np.float64)
-            model = selection[fp.name]["model"]
-            if model == "held":
-                sigma = np.full_like(sigma, (fp.mapping.hi - fp.mapping.lo) / math.sqrt(12.0))
-            elif model == "constant" and fp.kind == "map":
-                sigma = np.broadcast_to(found.constant_sigma[fp.key], sigma.shape).copy()
-            self.sigma[fp.key] = sigma
+        chosen, selection, sigmas = select_models(self.problem, estimates, found.sigma,
+                                                  max(16, 4 * self.settings.spp), found.constant_information,
+                                                  found.constant_sigma,
+                                                  refit_with={"loss_fn": self.loss_fn, "spp": max(16, 4 * self.settings.spp),
+                                                              "seed": self.settings.seed,
+                                                              "lr": self.settings.constant_lr})
+        self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_seconds = time.perf_counter() - t0
@@ -272,7 +268,7 @@ class FitRun:
                      "mapping": fp.mapping.name, "seen_fraction": fp.seen_fraction,
                      "offset_invariant": fp.offset_invariant}
             if fp.kind == "map":
-                entry.update(ladder=fp.levels, resolution=list(fp.shape_at(self.latents.levels[fp.key])[:2]),
+                entry.update(ladder=fp.levels, resolution=list(np.shape(answers[fp.key])[:2]),
                              metric_resolution=list(fp.metric_shape), texture_resolution=list(fp.full_shape[:2]))
             else:
                 entry["value"] = answers[fp.key].tolist()

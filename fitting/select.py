@@ -1,32 +1,38 @@
 """Model selection: the simplest model the views support, per parameter, and doing no harm.
 
-After a fit, each parameter has three candidate answers:
+After a fit, each map has these candidate answers, from the most degrees of freedom to the fewest:
 
-- ``map``: the fitted map as it is. (Measured and left: putting back to the
-  start the texels whose curvature says the views know less than the prior,
-  or pulling every texel towards the start by its share of prior information,
-  raised the held-out loss of a 16² stripes fit from 0.0022 to 0.0083: texels
-  that no pixel hits directly still learn through their bilinear neighbours,
-  which the diagonal curvature misses);
-- ``constant``: one value per channel, the information-weighted mean of the
-  map's texels (what a constant model's fit converges to where the problem is
-  locally linear);
+- ``map``: the fitted map as it is;
+- ``shared``: the map with each texel combined with its region's constant by their variances
+  (``fitting.regions.shared_map``): texels no view resolves take the value of the resolved texels of their
+  region instead of staying near the start. (Measured and left: pulling texels towards the *start* by
+  their share of prior information raised the held-out loss of a 16² stripes fit from 0.0022 to 0.0083:
+  texels that no pixel hits directly still learn through their bilinear neighbours, which the diagonal
+  curvature misses; the judge below rejects sharing where the same happens);
+- ``regions``: one constant per region of a partition the scene offers (``fitting.regions.partitions``:
+  base-colour clusters in Oklab, UV islands), each a candidate;
+- ``constant``: one value per channel, the information-weighted mean of the map's texels (what a constant
+  model's fit converges to where the problem is locally linear);
 - ``held``: the start value (the views say nothing that improves on it).
 
-The candidates are judged on every view (the fitted ones charged for each
-degree of freedom, the held-out ones as they are: ``HeldOutJudge``), rendered
-at common random numbers so that the difference between two candidates is not
-render noise. Starting from every parameter as a map,
-each parameter is replaced by its constant, then by its start value, whenever
-that does not raise the held-out loss by more than two standard errors of the
-difference (the per-pixel spread of the two candidates' squared residuals).
-The report gives, per parameter, the model chosen and every candidate's loss.
+A parameter fitted as a constant has the last two. The candidates are judged on every view (the fitted
+ones charged for each degree of freedom, the held-out ones as they are: ``HeldOutJudge``), rendered at
+common random numbers so that the difference between two candidates is not render noise. Starting from
+every parameter as a map, each parameter's candidates are tried in turn, the others held at their current
+choice, and a candidate replaces the current choice when its loss is not larger (a simpler candidate wins
+a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). A
+parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
+its start (``NO_EVIDENCE``). The report gives, per parameter, the model chosen, the regions it uses, and
+every candidate's loss.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 
-
+from .refine import refit
+from .regions import fit_regions, partitions, region_values, shared_map
 from .resample import resize
 
 #: Pixels per side of the tiles whose sums give the standard error of a difference (``HeldOutJudge``).
@@ -105,16 +111,75 @@ class HeldOutJudge:
         return float(np.sqrt(sums.size * sums.var(ddof=1)) / max(count, 1))
 
 
-def degrees_of_freedom(answer: np.ndarray, model: str) -> int:
-    return int(np.size(answer)) if model == "map" else (int(np.shape(answer)[-1]) if model == "constant" else 0)
+def degrees_of_freedom(answer: np.ndarray, model: str, regions: int = 0) -> int:
+    channels = int(np.shape(answer)[-1])
+    return {"map": int(np.size(answer)), "shared": int(np.size(answer)), "regions": regions * channels,
+            "constant": channels}.get(model, 0)
 
 
-def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None
-                  ) -> tuple[dict, dict]:
-    """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}}}); ``sigma`` weighs
-    the texels in a map's constant candidate; ``constant_sigma`` {key: (C,)} is one value's sigma from the views'
-    information alone (not how far the answer is from converged): where it is most of the prior's spread, the
-    views carry no evidence and the parameter is held at its start."""
+#: Candidates from the most to the fewest degrees of freedom: on equal losses the simpler one wins.
+ORDER = ("map", "shared", "regions", "constant", "held")
+
+
+@dataclass
+class Candidate:
+    """One model's answer for a parameter, its sigma, degrees of freedom and (regions) what it is built on."""
+
+    model: str
+    answer: np.ndarray
+    sigma: np.ndarray | None
+    dof: int
+    detail: str = ""
+    labels: np.ndarray | None = None  # regions: the partition's labels (h, w) on the answer's grid
+    regions: object = None  # regions: the ``fitting.regions.RegionModel`` it came from
+
+    @property
+    def label(self) -> str:
+        return f"{self.model}: {self.detail}" if self.detail else self.model
+
+
+def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) -> list:
+    """The candidates of one parameter, most complex first (see the module docstring)."""
+    answer = np.asarray(answer, np.float64)
+    start = start_like(problem, fp, answer.shape)
+    prior = np.full(answer.shape, (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0))
+    held = Candidate("held", start, prior, 0)
+    if fp.kind != "map":
+        return [Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels), held]
+    sigma = np.asarray(sigma, np.float64)
+    found = [Candidate("map", answer, sigma, int(answer.size))]
+    if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
+        return found + [held]
+    lo, hi = fp.mapping.lo, fp.mapping.hi
+    models = [fit_regions(partition, answer, sigma, lo, hi) for partition in partitions(problem, fp, answers)]
+    for model in models:
+        region_answer, region_sigma = model.as_map()
+        found.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
+                               model.partition.name, model.partition.labels, model))
+    if models:
+        # Sharing follows the partition whose constants leave the least unexplained spread in the texels.
+        best = min(models, key=lambda m: float(np.sum(m.shares @ (m.sigma ** 2))))
+        shared, shared_sigma = shared_map(best, answer, sigma, lo, hi)
+        found.insert(1, Candidate("shared", shared, shared_sigma, int(answer.size), best.partition.name))
+    const = information_weighted_constant(answer, sigma, fp.channels)
+    const_sigma = (np.broadcast_to(np.asarray(constant_sigma[fp.key], np.float64).reshape(-1)[: fp.channels],
+                                   answer.shape).copy() if constant_sigma and fp.key in constant_sigma else None)
+    found.append(Candidate("constant", np.broadcast_to(const, answer.shape).copy(), const_sigma, fp.channels))
+    return found + [held]
+
+
+def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None,
+                  value_sigma: dict | None = None, refit_with: dict | None = None) -> tuple[dict, dict, dict]:
+    """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
+    sigma {key: array} of the chosen answers).
+
+    ``sigma`` {key: array}: each texel's sigma of the map (weights the constants and regions built from it);
+    ``constant_sigma`` {key: (C,)}: one value's sigma from the views' information alone (not how far the
+    answer is from converged): where it is most of the prior's spread, the views carry no evidence and the
+    parameter is held at its start; ``value_sigma`` {key: (C,)}: the sigma of a constant answer (defaults to
+    ``constant_sigma``); ``refit_with`` {"loss_fn", "spp", "seed", "lr"}: refit the chosen models of few degrees
+    of freedom on the fitted views (``fitting.refine``), kept where the judge finds them no worse."""
+    value_sigma = value_sigma if value_sigma is not None else constant_sigma
     no_evidence = {}
     for fp in problem.fitted:
         # A parameter seen only through its differences (a height) has an invisible constant direction by
@@ -122,52 +187,77 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         if constant_sigma is not None and fp.key in constant_sigma and not fp.offset_invariant:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
-    candidates = {}
-    for fp in problem.fitted:
-        answer = np.asarray(answers[fp.key], np.float64)
-        start = start_like(problem, fp, answer.shape)
-        if fp.kind == "map":
-            entry = {"map": answer, "held": start}
-            if not fp.offset_invariant:  # a constant height is the flat start itself
-                const = information_weighted_constant(answer, sigma[fp.key], fp.channels)
-                entry["constant"] = np.broadcast_to(const, answer.shape).copy()
-        else:
-            entry = {"constant": answer, "held": start}
-        candidates[fp.key] = entry
+    options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma)
+               for fp in problem.fitted}
     judge = HeldOutJudge(problem, spp)
-    chosen = {fp.key: ("map" if fp.kind == "map" else "constant") for fp in problem.fitted}
+    chosen = {fp.key: options[fp.key][0] for fp in problem.fitted}
 
     def current(choice):
-        return {key: candidates[key][model] for key, model in choice.items()}
+        return {key: c.answer for key, c in choice.items()}
 
     def dof(choice):
-        return sum(degrees_of_freedom(candidates[k][m], m) for k, m in choice.items())
+        return sum(c.dof for c in choice.values())
 
     best = judge.residuals(current(chosen))
-    evidence = {fp.name: {chosen[fp.key]: judge.loss(best, dof(chosen))} for fp in problem.fitted}
+    best_loss = judge.loss(best, dof(chosen))
+    evidence = {fp.name: {chosen[fp.key].label: best_loss} for fp in problem.fitted}
     standard_errors = {fp.name: {} for fp in problem.fitted}
     for fp in problem.fitted:
-        for simpler in ("constant", "held"):
-            if simpler not in candidates[fp.key] or simpler == chosen[fp.key]:
-                continue
-            trial = dict(chosen, **{fp.key: simpler})
+        for candidate in options[fp.key][1:]:
+            trial = dict(chosen, **{fp.key: candidate})
             squared = judge.residuals(current(trial))
-            loss_trial, loss_best = judge.loss(squared, dof(trial)), judge.loss(best, dof(chosen))
-            evidence[fp.name][simpler] = loss_trial
-            standard_errors[fp.name][simpler] = judge.standard_error(squared, best)
-            if loss_trial <= loss_best:
-                chosen, best = trial, squared
-        if no_evidence.get(fp.key) and chosen[fp.key] != "held":
-            chosen = dict(chosen, **{fp.key: "held"})
+            loss = judge.loss(squared, dof(trial))
+            evidence[fp.name][candidate.label] = loss
+            standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            # Later candidates are simpler: an equal loss goes to them.
+            if loss <= best_loss:
+                chosen, best, best_loss = trial, squared, loss
+        if no_evidence.get(fp.key) and chosen[fp.key].model != "held":
+            chosen = dict(chosen, **{fp.key: options[fp.key][-1]})
             best = judge.residuals(current(chosen))
-    report = {fp.name: {"model": chosen[fp.key] if fp.kind == "map" or chosen[fp.key] == "held" else "constant",
-                        "evidence": evidence[fp.name],
-                        "evidence_standard_error": standard_errors[fp.name],
-                        **({"note": "the views carry less information about it than its range does: kept at "
-                                    "its start"} if no_evidence.get(fp.key) else {}),
-                        "judged_on": judge.description}
-              for fp in problem.fitted}
-    return current(chosen), report
+            best_loss = judge.loss(best, dof(chosen))
+    refitted = set()
+    if refit_with is not None:
+        # Each map's best model of few degrees of freedom (by the evidence above), refitted on the views, all
+        # together; then each parameter in turn takes its refitted model where the judge finds it no worse.
+        proposal = {}
+        for fp in problem.fitted:
+            few = [c for c in options[fp.key] if c.model in ("regions", "constant") and fp.kind == "map"]
+            if few:
+                proposal[fp.key] = min(few, key=lambda c: (evidence[fp.name][c.label], -ORDER.index(c.model)))
+        found = refit(problem, proposal, **refit_with) if proposal else {}
+        for fp in problem.fitted:
+            if fp.key not in found:
+                continue
+            base = proposal[fp.key]
+            candidate = replace(base, detail=(base.detail + ", " if base.detail else "") + "refitted",
+                                answer=found[fp.key])
+            if base.regions is not None:
+                values = region_values(base.labels, found[fp.key], base.regions.partition.count)
+                candidate = replace(candidate, regions=base.regions.with_values(values))
+            trial = dict(chosen, **{fp.key: candidate})
+            squared = judge.residuals(current(trial))
+            loss = judge.loss(squared, dof(trial))
+            evidence[fp.name][candidate.label] = loss
+            standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            if loss <= best_loss:
+                chosen, best, best_loss = trial, squared, loss
+                refitted.add(fp.key)
+    report = {}
+    for fp in problem.fitted:
+        pick = chosen[fp.key]
+        entry = {"model": pick.model, "evidence": evidence[fp.name],
+                 "evidence_standard_error": standard_errors[fp.name], "judged_on": judge.description}
+        if pick.model in ("regions", "shared"):
+            entry["regions"] = pick.detail.replace(", refitted", "")
+        if fp.key in refitted:
+            entry["refitted"] = True
+        if no_evidence.get(fp.key):
+            entry["note"] = "the views carry less information about it than its range does: kept at its start"
+        report[fp.name] = entry
+    sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
+    return current(chosen), report, sigmas
 
 
-__all__ = ["select_models", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE"]
+__all__ = ["select_models", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate",
+           "candidates_for", "ORDER"]

@@ -1,0 +1,112 @@
+"""Refitting a model of few degrees of freedom (constants per region, one constant) on the views themselves.
+
+A region model or a constant built from the fitted map inherits the map's bias: a map of thousands of texels
+is still far from converged where each texel gets little gradient (measured: the 6-region metallic truth of
+the ``piecewise`` corpus case, 0 or 1 per region, read 0.07-0.10 and 0.80-0.86 off a 30-s map fit). With a
+handful of values, each gathering the gradient of many pixels, a short optimisation on the fitted views
+converges where the map did not. ``refit`` runs it for every map whose chosen model has few degrees of
+freedom, all together (their renders interact), the others held at their chosen answers.
+
+The region values are latents of the parameter's own mapping; the texture the renderer sees is gathered
+from them per texel (``dr.gather``: its adjoint adds each texel's gradient into its region). Adam from
+``drjit.opt``, the fit's constant learning rate decayed along a cosine, one view per step in turn at the judge's
+samples per pixel (``fitting.select``: at the fit's own 4 spp, a refit started at the truth of a two-region
+sphere wandered 0.04 off it; at 16 spp, 0.007); the answer is the mean of the second half's iterates.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import drjit as dr
+import mitsuba as mi
+
+from .latents import ADAM_EPSILON
+from .step import step_seeds
+
+#: Steps of the refit: a few dozen passes over the views are enough for a few values (each step one view).
+STEPS = 64
+#: The rate at the last step, as a share of the first.
+FINAL_RATE = 0.05
+
+
+def _layout(candidate, fp):
+    """(values (R, C) numpy physical, texel index (h * w * C) into the flattened values, shape (h, w, C))."""
+    answer = np.asarray(candidate.answer, np.float64)
+    shape = answer.shape
+    channels = shape[-1]
+    if candidate.model == "constant":
+        values = answer.reshape(-1, channels)[:1]
+        labels = np.zeros(shape[:2], np.int64)
+    else:
+        labels = candidate.labels
+        count = int(labels.max()) + 1
+        values = np.empty((count + 1, channels))
+        flat = answer.reshape(-1, channels)
+        for r in range(count):
+            first = np.flatnonzero(labels.ravel() == r)
+            values[r] = flat[first[0]] if first.size else flat.mean(axis=0)
+        unlabelled = np.flatnonzero(labels.ravel() < 0)
+        values[count] = flat[unlabelled[0]] if unlabelled.size else flat.mean(axis=0)
+        labels = np.where(labels >= 0, labels, count)  # the fallback row
+    index = (labels.reshape(-1, 1) * channels + np.arange(channels)).ravel()
+    return values, index.astype(np.uint32), shape
+
+
+def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps: int = STEPS) -> dict:
+    """{key: physical answer} refitted for every candidate in ``chosen`` {key: Candidate} of model "regions" or
+    "constant" on a map; the other keys keep their answers. Returns only the refitted keys."""
+    fitted = {fp.key: fp for fp in problem.fitted}
+    targets = [k for k, c in chosen.items() if c.model in ("regions", "constant") and fitted[k].kind == "map"]
+    if not targets or not problem.sensors:
+        return {}
+    layouts = {key: _layout(chosen[key], fitted[key]) for key in targets}
+    problem.put_physical({k: c.answer for k, c in chosen.items() if k not in targets})
+    adam = dr.opt.Adam(lr=lr, epsilon=ADAM_EPSILON)
+    for key in targets:
+        values, _, _ = layouts[key]
+        adam[key] = mi.TensorXf(np.ascontiguousarray(fitted[key].mapping.inverse(values), np.float32))
+    indices = {key: mi.UInt32(layouts[key][1]) for key in targets}
+    widths = {key: layouts[key][2][1] for key in targets}
+    count = len(problem.sensors)
+    averages = {key: None for key in targets}
+    for step in range(steps):
+        view = step % count
+        # Cosine decay to ``FINAL_RATE`` of the rate: one view per step is a noisy gradient, and a constant rate
+        # leaves the values wandering by about one step's size (measured: a refit at a constant rate ended
+        # above the map's loss on a two-region sphere).
+        rate = lr * (FINAL_RATE + (1 - FINAL_RATE) * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
+        adam.set_learning_rate({key: dr.opaque(mi.Float, rate) for key in targets})
+        leaves = {}
+        for key in targets:
+            fp, shape = fitted[key], layouts[key][2]
+            physical = fp.mapping.forward(adam[key])
+            texture = mi.TensorXf(dr.gather(mi.Float, physical.array, indices[key]), shape)
+            leaves[key] = fp.scene_value(texture)
+        problem.put(leaves, widths)
+        image = mi.render(problem.scene, problem.params, sensor=problem.sensors[view], spp=spp,
+                          seed=dr.opaque(mi.UInt32, step_seeds(seed + 7919, step, view)))
+        dr.backward(loss_fn(image, problem.target_tensors[view]))
+        adam.step()
+        for key in targets:
+            fp = fitted[key]
+            if fp.mapping.name != "sigmoid":
+                value, promoted, lr_state, extra = adam.state[key]
+                projected = mi.TensorXf(fp.mapping.project(dr.detach(value)))
+                dr.enable_grad(projected)
+                adam.state[key] = (projected, promoted, lr_state, extra)
+        if step >= steps // 2:  # the answer is the mean of the second half's iterates
+            n = step - steps // 2 + 1
+            for key in targets:
+                latent = np.asarray(dr.detach(adam[key]).numpy(), np.float64)
+                averages[key] = latent if averages[key] is None else averages[key] + (latent - averages[key]) / n
+    out = {}
+    for key in targets:
+        values, index, shape = layouts[key]
+        physical = fitted[key].mapping.forward(averages[key])
+        out[key] = physical.reshape(values.shape).ravel()[index.astype(np.int64)].reshape(shape)
+    return out
+
+
+__all__ = ["refit", "STEPS"]

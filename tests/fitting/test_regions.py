@@ -1,0 +1,85 @@
+"""Regions the scene suggests, the per-region constant model and evidence shared within a region
+(fitting/regions.py, fitting/refine.py, fitting/select.py)."""
+import numpy as np
+
+import materials  # noqa: F401
+
+from fit_fixtures import make_config
+from fitting import fit
+from fitting.regions import Partition, colour_partition, fit_regions, perceptual, shared_map
+from scenes.images import bitmap_texture
+
+RED, BLUE = [0.7, 0.15, 0.1], [0.1, 0.2, 0.6]
+
+
+def halves(left, right, n=16):
+    """(n, n, len(left)) with ``left`` in the first half of the columns and ``right`` in the second."""
+    left, right = np.atleast_1d(np.asarray(left, np.float32)), np.atleast_1d(np.asarray(right, np.float32))
+    out = np.empty((n, n, left.size), np.float32)
+    out[:, : n // 2], out[:, n // 2:] = left, right
+    return out
+
+
+def test_base_colour_clusters_follow_the_colours_in_a_perceptual_space():
+    base = halves(RED, BLUE, 32)
+    partition = colour_partition(base, count=4)
+    assert partition is not None and partition.count == 2, "two colours: two regions, whatever count is asked"
+    left, right = partition.labels[:, :16], partition.labels[:, 16:]
+    assert np.ptp(left) == 0 and np.ptp(right) == 0 and left[0, 0] != right[0, 0]
+    assert colour_partition(np.full((8, 8, 3), 0.4), count=4) is None, "one colour: no partition"
+    # Oklab: white has lightness 1 and no chroma (the conversion is colour-science's, fed linear sRGB).
+    np.testing.assert_allclose(perceptual([1.0, 1.0, 1.0]), [1.0, 0.0, 0.0], atol=1e-3)
+
+
+def test_region_constants_are_the_weighted_least_squares_of_the_map():
+    """A noisy map of two constants, on a grid coarser than the labels (texels on the border cover both):
+    the region values come back, a texel with a huge sigma does not pull them, and an unseen region gets
+    the prior's spread as its sigma."""
+    rng = np.random.default_rng(0)
+    labels = np.zeros((32, 32), np.int64)
+    labels[:, 16:] = 1
+    labels[:4, :4] = 2  # a region that no texel of the map resolves
+    truth = halves(0.2, 0.7, 8)
+    sigma = np.full_like(truth, 0.02)
+    answer = truth + rng.normal(0.0, 0.02, truth.shape)
+    answer[0, 0], sigma[0, 0] = 0.95, 1e3  # unseen texel: the region-2 corner
+    model = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0)
+    np.testing.assert_allclose(model.values[:2, 0], [0.2, 0.7], atol=0.01)
+    assert model.sigma[0, 0] < 0.02 and model.sigma[1, 0] < 0.02
+    assert model.sigma[2, 0] > 0.25, "region 2 is seen only through a texel without information"
+    region_answer, region_sigma = model.as_map()
+    assert region_answer.shape == (32, 32, 1) and region_sigma.shape == (32, 32, 1)
+
+
+def test_sharing_gives_unresolved_texels_their_regions_value_and_keeps_resolved_ones():
+    labels = np.zeros((8, 8), np.int64)
+    labels[:, 4:] = 1
+    answer = halves(0.2, 0.7, 8)
+    sigma = np.full_like(answer, 0.01)
+    answer[2, 6], sigma[2, 6] = 0.5, 10.0  # unresolved: stayed at the start
+    answer[:, :2] = 0.3  # resolved detail within region 0: kept
+    model = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0)
+    shared, shared_sigma = shared_map(model, answer, sigma, 0.0, 1.0)
+    assert abs(shared[2, 6, 0] - 0.7) < 0.02 and shared_sigma[2, 6, 0] < 0.5
+    assert abs(shared[3, 1, 0] - 0.3) < 0.02, "a resolved texel keeps its own value"
+
+
+def test_a_region_model_recovers_per_region_constants_on_a_two_region_scene():
+    """The issue's test: a sphere whose roughness is 0.25 where its base colour is red and 0.6 where it is
+    blue. The fit picks constants per region of the base colour, each within 0.02 of the truth."""
+    truth = halves(0.25, 0.6, 16)
+    scene = {"ball": {"type": "sphere", "bsdf": {
+        "type": "principled", "metallic": 1.0, "base_color": bitmap_texture(halves(RED, BLUE, 16), "linear", 3),
+        "roughness": bitmap_texture(truth, "linear", 1)}}}
+    result = fit(make_config(scene, ["roughness"], res=32, views=6, iterations=120, spp=4, start_resolution=8,
+                             max_resolution=16))
+    p = result.report["params"]["roughness"]
+    assert p["model"] == "regions", p["evidence"]
+    assert p["regions"].startswith("base colour (2)")
+    answer = result.maps["roughness"][..., 0]
+    h, w = answer.shape
+    left, right = answer[:, : w // 2 - 1], answer[:, w // 2 + 1:]
+    assert np.ptp(left) < 1e-6 and np.ptp(right) < 1e-6, "one value per region"
+    assert abs(float(left.mean()) - 0.25) <= 0.02 and abs(float(right.mean()) - 0.6) <= 0.02, (left.mean(),
+                                                                                              right.mean())
+    assert p["calibration"] >= 0.9
