@@ -23,8 +23,9 @@ per parameter, the simplest model the views support (select.py: the map, one con
 its time is reported apart (``analysis_seconds``), not charged to the budget.
 
 Guards: ``max_skipped`` non-finite steps in a row, or a running median of the
-loss ``divergence_factor`` times above the smallest one seen, stop the fit
-with status ``"diverged"``; the best state is kept and written. A median over
+relative loss (each view's loss over that view's first: ``FitState.relative_loss``)
+``divergence_factor`` times above the smallest one seen, stop the fit with
+status ``"diverged"``; the best state is kept and written. A median over
 25 steps is the reference because a single best value of a noisy loss can be
 near zero (a healthy fit stopped at step 12 when its smoothed loss passed 20x
 such a value, while its map error was still falling).
@@ -54,7 +55,7 @@ from .select import select_models
 from .uncertainty import summarise, texel_uncertainty, warning_for
 from .state import (CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, thinned,
                     write_checkpoint)
-from .step import ViewLoss, render_loss, step_views
+from .step import ViewLoss, render_loss, render_view_losses, step_views
 
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
@@ -193,11 +194,13 @@ class FitRun:
                                             "resolution": fp.levels[level]})
         lr = s.lr * schedule(s.schedule, self.progress(), s.final_lr_fraction) * state.lr_scale
         views = step_views(s.seed, state.step, len(self.problem.sensors), s.views_per_step)
-        loss = render_loss(self.problem, self.latents, views, s.spp, s.seed, state.step, self.loss_fn,
-                           self.view_loss)
+        shares = render_view_losses(self.problem, self.latents, views, s.spp, s.seed, state.step, self.loss_fn,
+                                    self.view_loss)
         if self.grad_hook is not None:
             self._apply_hook()
-        total = float(loss[0])
+        dr.eval(shares)
+        shares = [float(share[0]) for share in shares]
+        total = sum(shares)
         if not (math.isfinite(total) and self.latents.all_finite_gradients()):
             self.latents.clear_gradients()
             self._skip()
@@ -210,7 +213,16 @@ class FitRun:
         state.elapsed += time.perf_counter() - t0
         state.step += 1
         state.consecutive = 0
+        self._record(lr, total, views, [share * len(views) for share in shares])
+
+    def _record(self, lr: float, total: float, views: list, view_losses: list):
+        """The step's history entry (its loss, and the loss relative to its views' first ones, which the
+        divergence guard reads), then the guard."""
+        state = self.state
         entry = {"step": state.step, "t": round(state.elapsed, 4), "loss": total, "lr": lr}
+        relative = state.relative_loss(views, view_losses)
+        if relative is not None:
+            entry["relative_loss"] = relative
         if state.step % METRICS_EVERY == 0 or state.step == 1:
             entry["map_error"] = self.problem.map_errors(self.answers())
         state.history.append(entry)
@@ -237,8 +249,12 @@ class FitRun:
                                     f"non-finite loss or gradient; the best maps (step {state.best_step}) are kept")
 
     def _guard_divergence(self):
+        """Stop a fit whose relative loss (each view's loss over its first: ``FitState.relative_loss``) has a
+        running median ``divergence_factor`` times its smallest. Not the loss itself: with one view a step its
+        running median swung 19x with the views drawn alone, and stopped healthy fits (docs/performance.md)."""
         state = self.state
-        recent = [h["loss"] for h in state.history[-MEDIAN_WINDOW:]]
+        recent = [h["relative_loss"] for h in state.history[-2 * MEDIAN_WINDOW:] if "relative_loss" in h]
+        recent = recent[-MEDIAN_WINDOW:]
         if len(recent) < MEDIAN_WINDOW:
             return
         median = float(np.median(recent))
@@ -246,8 +262,9 @@ class FitRun:
             state.best_median, state.best_step = median, state.step
             self.best = self.latents.snapshot()
         elif len(state.history) >= 2 * MEDIAN_WINDOW and median > self.settings.divergence_factor * state.best_median:
-            raise _Stop("diverged", f"stopped at step {state.step}: the loss's running median ({median:.3g}) grew "
-                                    f"past {self.settings.divergence_factor:g}x its smallest ({state.best_median:.3g});"
+            raise _Stop("diverged", f"stopped at step {state.step}: the running median of the loss relative to "
+                                    f"each view's first ({median:.3g}) grew past "
+                                    f"{self.settings.divergence_factor:g}x its smallest ({state.best_median:.3g});"
                                     f" the best maps (step {state.best_step}) are kept")
 
     def keep_best(self):

@@ -30,6 +30,8 @@ FORMAT_VERSION = 2
 #: in the checkpoint): one dict per step would grow a long fit's memory and the report rewritten at every
 #: checkpoint without bound (docs/performance.md).
 HISTORY_POINTS = 2000
+#: ``FitState`` fields that a checkpoint written before them lacks (their defaults are right for it).
+OPTIONAL_FIELDS = {"view_reference"}
 
 
 class FitError(RuntimeError):
@@ -46,13 +48,27 @@ class FitState:
     consecutive: int = 0
     skipped_at: list = field(default_factory=list)
     history: list = field(default_factory=list)
-    #: Smallest running median of the loss so far (the divergence guard's reference) and where it was.
+    #: Smallest running median of the relative loss so far (the divergence guard's reference) and where it was.
     best_median: float | None = None
     best_step: int = 0
     interruptions: int = 0
     initial_error: dict = field(default_factory=dict)
     #: (step, seconds, parameter, resolution) at every ladder change, for the charts.
     level_changes: list = field(default_factory=list)
+    #: Each view's first loss, by view number (a string: JSON's keys), that its later losses are divided by.
+    view_reference: dict = field(default_factory=dict)
+
+    def relative_loss(self, views, losses) -> float | None:
+        """The mean over ``views`` of each one's loss over its first loss (None where no view has a first loss
+        above zero). The divergence guard reads this, not the loss: with one view a step, the loss is mostly
+        *which* view was drawn (measured on the metalness sphere: 1e-5 to 0.08 between its 8 views), and a
+        running median of 25 draws swung 19x with the views alone (docs/performance.md)."""
+        ratios = []
+        for view, loss in zip(views, losses):
+            reference = self.view_reference.setdefault(str(view), float(loss))
+            if reference > 0:
+                ratios.append(float(loss) / reference)
+        return float(np.mean(ratios)) if ratios else None
 
     def compact(self, recent: int):
         """Thin the history once it is long, keeping the last ``recent`` entries whole (the guards read them)."""
@@ -65,11 +81,14 @@ class FitState:
     @classmethod
     def from_json(cls, data: dict, path) -> "FitState":
         names = {f.name for f in fields(cls)}
-        missing = names - set(data)
+        missing = names - set(data) - OPTIONAL_FIELDS
         if missing:
             raise FitError(f"{path}: damaged checkpoint (no {', '.join(sorted(missing))}); "
                            "start again without --resume")
-        return cls(**{k: data[k] for k in names})
+        state = cls(**{k: data[k] for k in names if k in data})
+        if "view_reference" not in data:
+            state.best_median = None  # a median of raw losses: the guard starts again on relative ones
+        return state
 
 
 def thinned(history: list, points: int = HISTORY_POINTS) -> list:

@@ -121,21 +121,32 @@ class ViewLoss:
 
 def render_loss(problem, latents, views, spp: int, seed: int, step: int, loss_fn, view_loss: ViewLoss | None = None):
     """The mean loss over ``views`` (a Dr.Jit scalar, not read back); gradients land on the latents."""
+    total = mi.Float(0.0)
+    for loss in render_view_losses(problem, latents, views, spp, seed, step, loss_fn, view_loss):
+        total += loss
+    return total
+
+
+def render_view_losses(problem, latents, views, spp: int, seed: int, step: int, loss_fn,
+                       view_loss: ViewLoss | None = None) -> list:
+    """Each view's share of the step's mean loss (Dr.Jit scalars, not read back: its own loss / len(views));
+    the mean's gradients land on the latents. The divergence guard compares each view with itself
+    (fitting/optimize.py): views' losses differ by orders of magnitude."""
     view_loss = view_loss or ViewLoss(problem, loss_fn, spp, frozen=False)
     inputs = {key: latents.latent(key) for key in latents.fitted}
     widths = {fp.key: fp.shape_at(latents.levels[fp.key])[1] for fp in problem.fitted if fp.kind == "map"}
     weight = dr.opaque(mi.Float, 1.0 / len(views))
-    total, grads = mi.Float(0.0), None
+    shares, grads = [], None
     for v in views:
         loss, g = view_loss.function(problem.scene, inputs, widths, problem.target_tensors[v], problem.sensors[v],
                                      dr.opaque(mi.UInt32, step_seeds(seed, step, v)), weight)
-        total += loss
+        shares.append(loss)
         grads = g if grads is None else {key: grads[key] + g[key] for key in g}
         for key in inputs:  # the next view starts from no gradient (its own is added above)
             dr.clear_grad(inputs[key])
     for key, g in (grads or {}).items():
         dr.set_grad(inputs[key], g)
-    return total
+    return shares
 
 
-__all__ = ["step_seeds", "step_views", "render_loss", "ViewLoss"]
+__all__ = ["step_seeds", "step_views", "render_loss", "render_view_losses", "ViewLoss"]

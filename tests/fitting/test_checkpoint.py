@@ -151,11 +151,11 @@ def test_the_divergence_guard_ignores_one_lucky_near_zero_loss():
     losses[30] = 3e-7
     for i, loss in enumerate(losses):
         run.state.step = i + 1
-        run.state.history.append({"loss": loss})
+        run.state.history.append({"loss": loss, "relative_loss": loss})
         run._guard_divergence()  # must not raise
     for i in range(60):
         run.state.step += 1
-        run.state.history.append({"loss": 0.1})
+        run.state.history.append({"loss": 0.1, "relative_loss": 0.1})
         try:
             run._guard_divergence()
         except _Stop as stop:
