@@ -60,10 +60,10 @@ from .step import ViewLoss, render_loss, render_view_losses, step_views
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
 #: Record the step's render and backward pass once and replay them (fitting/step.py; 2.15x a forward render
-#: against 2.86x traced, docs/performance.md). Off by default: measured on the course's metalness sphere, a
-#: frozen fit's loss jumped 20x after about 1700 replays (the guard stopped it at step 1705 and 1912 in two
-#: runs) where the traced fit ran 1884 steps to 0.082; ``PBRFIT_FREEZE=1`` turns it on for experiments.
-FROZEN = os.environ.get("PBRFIT_FREEZE", "0") == "1"
+#: against 2.86x traced, docs/performance.md). On by default; ``PBRFIT_FREEZE=0`` traces every step instead.
+#: (It was off for a while: a frozen metalness fit "diverged" at step 1705; the guard was fooled by which views
+#: were drawn, not by the replays, which match the traced step at every step: docs/performance.md.)
+FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
 

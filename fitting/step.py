@@ -9,8 +9,11 @@ leaves and carries the gradient through each mapping to its latent (Dr.Jit's
 chain rule, no host copy). One view's graph is alive at a time.
 
 The render, loss and backward pass to the leaves can be *frozen* (``dr.freeze``,
-on by default: ``fitting.optimize.FROZEN``): their kernels recorded once and
-replayed on later steps without tracing Python again. Putting the leaves into
+on by default: ``fitting.optimize.FROZEN``, ``PBRFIT_FREEZE=0`` turns it off):
+their kernels recorded once and replayed on later steps without tracing Python
+again. A replay computes what tracing computes, step by step, across ladder
+levels (``benchmarks/frozen_vs_traced.py``: within 4e-7 over 200 steps of the
+metalness sphere, docs/performance.md). Putting the leaves into
 the scene stays outside the recording: with Dr.Jit 1.5.0, a texture's
 ``parameters_changed`` recorded inside it crashed a fit whose map had its
 texture's own resolution. The seed is an opaque

@@ -1,9 +1,9 @@
 """Memory stays flat over a long fit (issue 14), and the history a fit keeps is bounded.
 
 The RSS test runs ``benchmarks/memory_long_fit.py``'s fit (4 views at 8², 1 spp,
-a 16² roughness map held at one level, the frozen step, which is off by default
-but is the only one fast enough for a test of thousands of steps: the traced default
-took 720 s for 10 000 steps, +3.7 % from step 1000, docs/performance.md) for 5000 steps in a
+a 16² roughness map held at one level, the frozen step, the default and the only one
+fast enough for a test of thousands of steps: traced, it took 720 s for 10 000 steps,
++3.7 % from step 1000, docs/performance.md) for 5000 steps in a
 fresh interpreter and compares the resident set size at the end with that at
 step 1000, after the first recordings and a warm-up in which RSS rises by
 about 10 MB over some 1200 steps, then levels off (docs/performance.md). It is
