@@ -1,5 +1,5 @@
-"""The corpus benchmark (issue 9): every case of ``benchmarks/corpus_cases.py`` with the method's defaults,
-against the tutorial loop at equal time.
+"""The corpus benchmark (issue 9): every case of ``fitting/corpus.py`` (re-exported by
+``benchmarks/corpus_cases.py``) with the method's defaults, against the tutorial loop at equal time.
 
 A case sets only its scene, its views, the fitted parameters and the budget; this runner adds nothing
 but the budget (``fit.seconds``, an iteration cap that the budget always reaches first, and no progress

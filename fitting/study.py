@@ -23,7 +23,11 @@
 Each grid cell x method x seed is one run, written to ``DIR/runs/<id>/`` like
 ``pbrfit fit --out``; the id is a hash of the run's full config, so the same
 id always means the same fit. A named axis's value may also carry
-``base = "other.toml"`` to switch the base config (a study over several cases).
+``base = "other.toml"`` to switch the base config (a study over several cases),
+or ``corpus = "dark"`` to start from a case of the corpus (``fitting/corpus.py``;
+``[study] corpus = "dark"`` makes one the base), and ``methods = ["pbrfit"]`` to
+run that value with those methods only. ``[study] overrides`` (dotted keys) apply
+to every run, before the cell's and the method's.
 
 The runs go to a ``dask.distributed`` cluster: a ``LocalCluster`` of worker
 processes sized to the machine (each worker sets Dr.Jit's thread count so that
@@ -45,6 +49,7 @@ import copy
 import hashlib
 import itertools
 import json
+import math
 import os
 import sys
 import threading
@@ -60,6 +65,10 @@ from .study_worker import check_access, host_census, run_one, stop_study
 FINISHED = ("completed", "diverged", "error", "timeout")
 #: Keys of a method table that choose the method rather than override the config.
 METHOD_KEYS = ("baseline", "baseline_resolution", "baseline_lr")
+#: Keys of a named axis's value that are not config overrides.
+VALUE_KEYS = ("label", "base", "corpus", "methods")
+#: The keys of ``[study]``.
+STUDY_KEYS = ("base", "corpus", "seeds", "design", "timeout", "overrides")
 #: The memory a worker process needs for a small fit (Mitsuba, Dr.Jit's kernels, the targets); bounds
 #: the default worker count on small machines.
 WORKER_MEMORY_BYTES = 1.5e9
@@ -78,10 +87,11 @@ class Run:
     axes: dict  # column -> value (a named axis: its label)
     data: dict  # {"scene": ..., "target": ..., "fit": ...}
     base_dir: str
-    source: str  # the base config file
+    source: str  # the base config file, or "corpus:<case>"
     baseline: dict | None = None  # {"resolution", "lr"} for the tutorial loop, None for pbrfit's fit
     varied: str | None = None  # design = "axes": the axis this run varies (None: the base point)
     invalid: str | None = None  # the config's one-line error, when the overrides make it invalid
+    corpus: str | None = None  # the corpus case it starts from (its scene function is rebuilt where it runs)
 
 
 @dataclass
@@ -133,24 +143,62 @@ def _is_config_key(key: str) -> bool:
     return key.split(".", 1)[0] in ("scene", "target", "fit") and "." in key
 
 
+def _source(path: Path, where: str, table: dict):
+    """Where a value's (or the study's) config starts: ("file", name), ("corpus", case) or None."""
+    if "base" in table and "corpus" in table:
+        raise StudyError(f"{path}: {where} has both base and corpus; a run starts from one of them")
+    if "corpus" in table:
+        if not isinstance(table["corpus"], str) or not table["corpus"]:
+            raise StudyError(f"{path}: {where}.corpus must name a corpus case, e.g. \"dark\"")
+        return ("corpus", table["corpus"])
+    if "base" in table:
+        if not isinstance(table["base"], str) or not table["base"]:
+            raise StudyError(f"{path}: {where}.base must be the path of a fit config")
+        return ("file", table["base"])
+    return None
+
+
+def _value_methods(path: Path, where: str, value: dict):
+    """A named axis value's ``methods`` list (None: every method)."""
+    if "methods" not in value:
+        return None
+    names = value["methods"]
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise StudyError(f"{path}: {where}.methods must be a non-empty list of method names")
+    return tuple(names)
+
+
 def _axis_values(path: Path, key: str, values) -> list:
-    """The values of one grid axis, as [(column value, {dotted key: override}, base or None)]."""
+    """The values of one grid axis, as [(column value, {dotted key: override}, source or None, methods or None)]."""
     if not isinstance(values, list) or not values:
         raise StudyError(f"{path}: grid.{key!r} must be a non-empty list of values")
     if _is_config_key(key):
-        return [(v, {key: v}, None) for v in values]
+        return [(v, {key: v}, None, None) for v in values]
     out = []
     for value in values:
         if not isinstance(value, dict) or "label" not in value:
             raise StudyError(f"{path}: grid.{key!r} is a named axis (not a dotted key into [scene], [target] or "
                              "[fit]); each value must be a table with a 'label' and dotted overrides")
-        overrides = _flatten({k: v for k, v in value.items() if k not in ("label", "base")})
+        where = f"grid.{key!r} value {value['label']!r}"
+        overrides = _flatten({k: v for k, v in value.items() if k not in VALUE_KEYS})
         bad = [k for k in overrides if not _is_config_key(k)]
         if bad:
-            raise StudyError(f"{path}: grid.{key!r} value {value['label']!r}: {bad[0]!r} is not a dotted key into "
-                             "[scene], [target] or [fit]")
-        out.append((str(value["label"]), overrides, value.get("base")))
+            raise StudyError(f"{path}: {where}: {bad[0]!r} is not a dotted key into [scene], [target] or [fit]")
+        out.append((str(value["label"]), overrides, _source(path, where, value), _value_methods(path, where, value)))
     return out
+
+
+def _study_overrides(path: Path, table) -> dict:
+    """``[study] overrides``: dotted keys applied to every run before the cell's."""
+    if table is None:
+        return {}
+    if not isinstance(table, dict):
+        raise StudyError(f"{path}: study.overrides must be a table of dotted keys, e.g. {{ \"fit.seconds\" = 15 }}")
+    overrides = _flatten(table)
+    bad = [k for k in overrides if not _is_config_key(k)]
+    if bad:
+        raise StudyError(f"{path}: study.overrides: {bad[0]!r} is not a dotted key into [scene], [target] or [fit]")
+    return overrides
 
 
 def _methods(path: Path, table) -> dict:
@@ -176,7 +224,7 @@ def _methods(path: Path, table) -> dict:
 
 
 def _cells(axes: dict, design: str) -> list:
-    """Grid cells as [(varied axis or None, {axis: (column value, overrides, base)})]."""
+    """Grid cells as [(varied axis or None, {axis: (column value, overrides, source, methods)})]."""
     names = list(axes)
     if not names:
         return [(None, {})]
@@ -189,10 +237,26 @@ def _cells(axes: dict, design: str) -> list:
     return cells
 
 
-def run_id(data: dict, base_dir: str, baseline) -> str:
+def run_id(data: dict, base_dir: str, baseline, corpus: str | None = None) -> str:
     """A hash of everything that defines the fit: the same id always means the same fit."""
-    text = json.dumps({"config": data, "base_dir": base_dir, "baseline": baseline}, sort_keys=True, default=str)
+    fields = {"config": data, "base_dir": base_dir, "baseline": baseline}
+    if corpus is not None:  # the scene function the config leaves out, by its case's name
+        fields["corpus"] = corpus
+    text = json.dumps(fields, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def with_scene_function(data: dict, corpus: str | None) -> dict:
+    """A run's config with its corpus case's scene function put back (procedural cases); ``data`` itself
+    for any other run. Called where the config is read: the client's check and the worker's fit."""
+    from .corpus import scene_function
+
+    function = scene_function(corpus) if corpus else None
+    if function is None:
+        return data
+    data = dict(data)
+    data["scene"] = {**data.get("scene", {}), "scene_dict": function}
+    return data
 
 
 def load_study(path) -> Study:
@@ -205,11 +269,14 @@ def load_study(path) -> Study:
     if unknown:
         raise StudyError(f"{path}: unknown table [{unknown[0]}]; a study has [study], [grid] and [methods]")
     head = data.get("study")
-    if not isinstance(head, dict) or "base" not in head:
-        raise StudyError(f"{path}: [study] needs base = \"fit.toml\" (the fit config the runs start from)")
-    extra = sorted(set(head) - {"base", "seeds", "design", "timeout"})
+    if not isinstance(head, dict) or not ("base" in head or "corpus" in head):
+        raise StudyError(f"{path}: [study] needs base = \"fit.toml\" (the fit config the runs start from) or "
+                         "corpus = \"case\" (a case of the corpus)")
+    extra = sorted(set(head) - set(STUDY_KEYS))
     if extra:
-        raise StudyError(f"{path}: [study] has no key {extra[0]!r}; known keys: base, seeds, design, timeout")
+        raise StudyError(f"{path}: [study] has no key {extra[0]!r}; known keys: {', '.join(STUDY_KEYS)}")
+    study_source = _source(path, "[study]", head)
+    study_overrides = _study_overrides(path, head.get("overrides"))
     seeds = head.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
                                                            for s in seeds):
@@ -225,43 +292,83 @@ def load_study(path) -> Study:
         raise StudyError(f"{path}: [grid] must be a table of dotted keys and their lists of values")
     axes = {key: _axis_values(path, key, values) for key, values in grid.items()}
     methods = _methods(path, data.get("methods"))
-
-    bases = {}
-
-    def base_for(name) -> tuple[Path, dict]:
-        file = (path.parent / (name or head["base"])).resolve()
-        if file not in bases:
-            bases[file] = _read_toml(file, "base config")
-        return file, bases[file]
+    for values in axes.values():
+        for label, _, _, only in values:
+            unknown_methods = [m for m in only or () if m not in methods]
+            if unknown_methods:
+                raise StudyError(f"{path}: grid value {label!r}: no method {unknown_methods[0]!r}; the methods are: "
+                                 f"{', '.join(methods)}")
+    base_for = _BaseConfigs(path)
 
     runs = []
     for varied, cell in _cells(axes, design):
-        cell_base = next((b for _, _, b in cell.values() if b), None)
+        source = next((v[2] for v in cell.values() if v[2]), None) or study_source
+        allowed = [set(v[3]) for v in cell.values() if v[3]]
         for method, (method_overrides, baseline) in methods.items():
+            if any(method not in names for names in allowed):
+                continue
             for seed in seeds:
-                file, base = base_for(cell_base)
-                config = copy.deepcopy(base)
-                for _, overrides, _ in cell.values():
+                base = base_for(source)
+                config = copy.deepcopy(base.data)
+                for overrides in [study_overrides] + [v[1] for v in cell.values()] + [method_overrides]:
                     for key, value in overrides.items():
                         set_dotted(config, key, value)
-                for key, value in method_overrides.items():
-                    set_dotted(config, key, value)
                 set_dotted(config, "fit.seed", seed)
                 set_dotted(config, "fit.progress", False)  # no bars inside workers
                 columns = {name: (cell[name][0] if name in cell else None) for name in axes}
                 invalid = None
                 try:
-                    config_from_dict(copy.deepcopy(config), base_dir=file.parent, path=file)
+                    config_from_dict(with_scene_function(copy.deepcopy(config), base.corpus), base_dir=base.folder,
+                                     path=base.source)
                 except ConfigError as error:
                     invalid = " ".join(str(error).split())
-                runs.append(Run(id=run_id(config, str(file.parent), baseline), method=method, seed=seed,
-                                axes=columns, data=config, base_dir=str(file.parent), source=str(file),
-                                baseline=baseline, varied=varied, invalid=invalid))
+                runs.append(Run(id=run_id(config, str(base.folder), baseline, base.corpus), method=method, seed=seed,
+                                axes=columns, data=config, base_dir=str(base.folder), source=base.source,
+                                baseline=baseline, varied=varied, invalid=invalid, corpus=base.corpus))
+    if not runs:
+        raise StudyError(f"{path}: no run: every cell's methods exclude every method")
     if all(r.invalid for r in runs):
         raise StudyError(f"{path}: no run has a valid config; the first: {runs[0].invalid}")
-    files = sorted({str(f) for f in bases} | {p for r in runs if not r.invalid for p in _referenced_files(r)})
+    files = sorted(set(base_for.files) | {p for r in runs if not r.invalid for p in _referenced_files(r)})
     return Study(path=path, runs=runs, axes=list(axes), methods=list(methods), design=design,
                  timeout=float(timeout) if timeout else None, files=files)
+
+
+@dataclass
+class _Base:
+    """A run's starting config: its data, the folder its relative paths resolve against, its name."""
+    data: dict
+    folder: Path
+    source: str
+    corpus: str | None = None
+
+
+class _BaseConfigs:
+    """The study's base configs, each read (a file) or built (a corpus case) once."""
+
+    def __init__(self, study_path: Path):
+        self.study_path = study_path
+        self.cache = {}
+        self.files = []  # the base config files (the workers must read them)
+
+    def __call__(self, source) -> _Base:
+        if source not in self.cache:
+            self.cache[source] = self._load(*source)
+        return self.cache[source]
+
+    def _load(self, kind: str, name: str) -> _Base:
+        if kind == "file":
+            file = (self.study_path.parent / name).resolve()
+            self.files.append(str(file))
+            return _Base(_read_toml(file, "base config"), file.parent, str(file))
+        from .corpus import CaseUnavailable, study_config
+
+        try:
+            data, _ = study_config(name)
+        except CaseUnavailable as error:
+            raise StudyError(f"{self.study_path}: {error}") from None
+        # Relative paths in a corpus run's overrides resolve against the study file's folder.
+        return _Base(data, self.study_path.parent.resolve(), f"corpus:{name}", corpus=name)
 
 
 def _referenced_files(run: Run) -> list:
@@ -438,7 +545,8 @@ def _run_on(client, study, out, todo, token, rows, progress, on_result) -> bool:
     futures = {}
     for run in todo:
         payload = {"id": run.id, "method": run.method, "seed": run.seed, "axes": run.axes, "varied": run.varied,
-                   "data": run.data, "base_dir": run.base_dir, "source": run.source, "baseline": run.baseline}
+                   "data": run.data, "base_dir": run.base_dir, "source": run.source, "baseline": run.baseline,
+                   "corpus": run.corpus}
         # pure=False: a resumed run is the same id but new work; retries=0: a failed run is data.
         futures[client.submit(run_one, payload, str(out), token, shares, study.timeout, key=f"run-{run.id}-{token}",
                               pure=False)] = run
@@ -528,15 +636,37 @@ def table_of(study: Study, rows: dict):
     frame = frame[head + params + tail + rest]
     for column in study.axes:
         frame[column] = _plain_column(frame[column])
-    for column in ("seconds", "iterations", "held_out_psnr", "error", "error_initial", "wall_seconds"):
+    for column in ("seconds", "iterations", "held_out_psnr", "error", "error_identifiable", "error_initial",
+                   "wall_seconds"):
         if column in frame.columns:
             frame[column] = pd.to_numeric(frame[column], errors="coerce")
+    _errors_from_params(frame)
     return frame
+
+
+def _errors_from_params(frame) -> None:
+    """``error`` (the mean of each fitted parameter's RMSE over its seen texels: every method's measure) and
+    ``error_identifiable`` (the identifiable part where the report gives it, else the seen one), from the
+    per-parameter columns, so that rows written by any version of the worker read the same."""
+    import pandas as pd
+
+    names = [c[:-len(".rmse_seen")] for c in frame.columns if c.endswith(".rmse_seen")]
+    if not names:
+        return
+    seen = pd.DataFrame({n: pd.to_numeric(frame[f"{n}.rmse_seen"], errors="coerce") for n in names})
+    identifiable = pd.DataFrame({n: pd.to_numeric(frame[f"{n}.rmse_identifiable"], errors="coerce")
+                                 if f"{n}.rmse_identifiable" in frame.columns else seen[n] for n in names}).fillna(seen)
+    has = seen.notna().any(axis=1)
+    for column, values in (("error", seen), ("error_identifiable", identifiable)):
+        before = pd.to_numeric(frame[column], errors="coerce") if column in frame.columns else float("nan")
+        frame[column] = values.mean(axis=1).where(has, before)
 
 
 def _plain_column(series):
     """Grid values as one parquet type: numbers stay numbers; lists and tables become JSON text."""
-    values = [json.dumps(v, sort_keys=True) if isinstance(v, (list, dict)) else v for v in series]
+    # A run that leaves an axis unset (design = "axes") reaches here as None or as pandas' NaN: both are empty.
+    values = [json.dumps(v, sort_keys=True) if isinstance(v, (list, dict)) else
+              None if isinstance(v, float) and math.isnan(v) else v for v in series]
     if all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in values):
         return series.__class__(values, index=series.index, dtype="float64" if any(
             isinstance(v, float) for v in values) or None in values else "int64")

@@ -210,16 +210,16 @@ def write_page(study, out: Path, table) -> Path:
                         "median error": float(finished["error"].median()) if len(finished) else float("nan"),
                         "median seconds": float(finished["seconds"].median()) if len(finished) else float("nan")})
     summary = pd.DataFrame(summary)
-    columns = [c for c in ["id", "method", "seed"] + study.axes + ["status", "failure", "error", "error_initial",
-                                                                  "seconds", "iterations", "held_out_psnr",
-                                                                  "worker", "message"] if c in frame.columns]
+    columns = [c for c in ["id", "method", "seed"] + study.axes + [
+        "status", "failure", "error", "error_identifiable", "error_initial", "seconds", "iterations", "held_out_psnr",
+        "worker", "message"] if c in frame.columns]
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(study.path.name)}</title>
 <style>body{{font-family:sans-serif;margin:1.5em}} table{{border-collapse:collapse;font-size:12px}}
 td,th{{border:1px solid #ccc;padding:2px 6px}} img{{max-width:100%}}</style></head><body>
 <h1>Study {html.escape(study.path.name)}</h1>
 <p>{len(frame)} runs ({html.escape(study.design)} design over {len(study.axes)} axes, methods:
 {html.escape(', '.join(study.methods))}). Map error: the mean over the fitted parameters of each one's RMSE
-over the seen texels (the identifiable part where the report has it). A failure: an error, a timeout, a
+over the seen texels, the same measure for every method (the identifiable part: error_identifiable). A failure: an error, a timeout, a
 diverged fit, a non-finite error, an error above its start, or above twice the best method's at the same
 setting.</p>
 {_html_table(summary, list(summary.columns))}

@@ -6,6 +6,8 @@ never raises for a failed fit (failures are data). ``stop_study(token)`` stops a
 worker: a fit stops at its next step and saves its checkpoint (through the fit's per-step hook);
 the tutorial loop, which has no checkpoint, is interrupted where it is. ``check_access`` and
 ``host_census`` answer the client's checks (can this worker read the study's files, how many cores).
+A run that starts from a procedural corpus case gets its scene function here, rebuilt from the
+case's name (``fitting/corpus.py``): a function travels in no config.
 """
 from __future__ import annotations
 
@@ -71,21 +73,28 @@ def _summary(report: dict) -> dict:
     """The table's per-run columns from a fit's report."""
     row = {"status": report.get("status"), "message": report.get("message", ""),
            "seconds": report.get("seconds"), "iterations": report.get("iterations")}
-    errors, starts = [], []
+    errors, identifiable, starts = [], [], []
     for name, entry in report.get("params", {}).items():
         for key in ("rmse_seen", "rmse_identifiable", "seen_fraction"):
             if key in entry:
                 row[f"{name}.{key}"] = entry[key]
-        best = entry.get("rmse_identifiable", entry.get("rmse_seen"))
-        if best is not None:
-            errors.append(best)
+        if entry.get("rmse_seen") is not None:
+            errors.append(entry["rmse_seen"])
+            identifiable.append(entry.get("rmse_identifiable", entry["rmse_seen"]))
             starts.append(entry.get("rmse_initial"))
     psnrs = list(report.get("held_out_psnr", {}).values())
     row["held_out_psnr"] = float(sum(psnrs) / len(psnrs)) if psnrs else None
-    # One error per run for the charts: the mean over the fitted parameters of each one's RMSE.
-    row["error"] = float(sum(errors) / len(errors)) if errors else None
-    row["error_initial"] = (float(sum(starts) / len(starts)) if starts and None not in starts else None)
+    # One error per run for the charts: the mean over the fitted parameters of each one's RMSE over the seen
+    # texels, the measure every method has (the tutorial loop reports no identifiable part), so that "twice
+    # the best method's" compares like with like; the identifiable part, where the fit reports it, apart.
+    row["error"] = mean(errors)
+    row["error_identifiable"] = mean(identifiable)
+    row["error_initial"] = mean(starts) if None not in starts else None
     return row
+
+
+def mean(values: list):
+    return float(sum(values) / len(values)) if values else None
 
 
 def _baseline_report(config, method: dict, out: Path) -> dict:
@@ -153,7 +162,8 @@ def run_one(run: dict, out_root: str, token: str, threads, timeout: float | None
     row["threads"] = set_threads(int(threads))
     (out / "run.json").write_text(json.dumps({"id": run["id"], "method": run["method"], "seed": run["seed"],
                                               "axes": run["axes"], "base": run["source"], "baseline": run["baseline"],
-                                              "config": run["data"]}, indent=1, default=str))
+                                              "corpus": run.get("corpus"), "config": run["data"]}, indent=1,
+                                             default=str))
     key = (token, run["id"])
     stop = threading.Event()
     entry = {"thread": threading.get_ident(), "stop": stop, "cooperative": run["baseline"] is None}
@@ -197,8 +207,11 @@ def _execute(run: dict, out: Path, resume: bool, stop: threading.Event) -> dict:
     """The fit itself; its report dict."""
     from .config import config_from_dict
     from .optimize import fit
+    from .study import with_scene_function
 
-    config = config_from_dict(copy.deepcopy(run["data"]), base_dir=run["base_dir"], path=run["source"])
+    # A procedural corpus case's scene is a function: rebuilt here from the case's name (fitting/corpus.py).
+    data = with_scene_function(copy.deepcopy(run["data"]), run.get("corpus"))
+    config = config_from_dict(data, base_dir=run["base_dir"], path=run["source"])
     if run["baseline"] is not None:
         return _baseline_report(config, run["baseline"], out)
     def stop_at_step(run_state):  # a hook after every step: the fit's own Ctrl-C path (checkpoint, "interrupted")

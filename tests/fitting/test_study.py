@@ -120,6 +120,26 @@ def test_failure_rules_and_the_pareto_front():
     assert got == ["", "over 2x the best", "above its start", "diverged", "non-finite", None]
 
 
+def test_the_error_compares_methods_on_the_same_measure(tmp_path):
+    # pbrfit reports an identifiable RMSE, the tutorial loop does not: the error the charts and the
+    # "twice the best" rule read is the seen RMSE for both; the identifiable one is a column apart.
+    study = studies.load_study(write_study(tmp_path, "[methods.pbrfit]\n[methods.tutorial]\nbaseline = true\n"))
+    ours, theirs = study.runs
+    rows = {ours.id: {"status": "completed", "a.rmse_seen": 0.30, "a.rmse_identifiable": 0.05, "b.rmse_seen": 0.10,
+                      "error": 0.075, "error_initial": 0.5},  # "error" as an earlier worker wrote it
+            theirs.id: {"status": "completed", "a.rmse_seen": 0.20, "b.rmse_seen": 0.10, "error_initial": 0.5}}
+    table = studies.table_of(study, rows).set_index("method")
+    assert table.loc["pbrfit", "error"] == pytest.approx(0.20) and table.loc["tutorial", "error"] == pytest.approx(0.15)
+    assert table.loc["pbrfit", "error_identifiable"] == pytest.approx(0.075)
+    assert table.loc["tutorial", "error_identifiable"] == pytest.approx(0.15)
+    assert list(failures(table.reset_index(), [])["failure"]) == ["", ""], "0.20 is not over twice 0.15"
+    from fitting.study_worker import _summary  # the worker's row: the same two errors
+
+    summary = _summary({"params": {"a": {"rmse_seen": 0.3, "rmse_identifiable": 0.05, "rmse_initial": 0.5},
+                                   "b": {"rmse_seen": 0.1, "rmse_initial": 0.5}}})
+    assert summary["error"] == pytest.approx(0.2) and summary["error_identifiable"] == pytest.approx(0.075)
+
+
 def test_a_worker_that_cannot_see_the_files_is_told_so(tmp_path):
     problems = studies.check_access([str(tmp_path / "missing.toml")], str(tmp_path / "out"))
     assert problems == [f"cannot read {tmp_path / 'missing.toml'}"]
@@ -255,3 +275,88 @@ def test_command_line_mistakes_are_one_line(tmp_path, capsys, extra, message):
     assert main(["study", str(path), "--out", str(tmp_path / "out"), *extra]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("pbrfit: error: ") and message in err and "\n" not in err, err
+
+
+# ---------------------------------------------------------------- corpus cases in a study
+#: Every run of a corpus study made tiny: two 16² views of 8 spp, a few steps.
+TINY_CORPUS = ('overrides = { "target.views" = 2, "target.held_out" = 1, "target.resolution" = 16, '
+               '"target.spp" = 8, "fit.spp" = 1, "fit.iterations" = 4, "fit.checkpoint_every" = 2 }\n')
+
+
+def write_corpus_study(folder: Path, body: str, head: str = 'corpus = "dark"\n') -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "study.toml"
+    path.write_text("[study]\n" + head + body)
+    return path
+
+
+def test_a_study_starts_from_corpus_cases_by_name(tmp_path):
+    from fitting import corpus
+
+    path = write_corpus_study(tmp_path, TINY_CORPUS + 'design = "axes"\n[grid]\ncase = [\n'
+                              '  { label = "rough_low", corpus = "rough_low", "fit.spp" = 2 },\n'
+                              '  { label = "rough_high", corpus = "rough_high", methods = ["pbrfit"] },\n]\n'
+                              "[methods.pbrfit]\n[methods.tutorial]\nbaseline = true\n")
+    study = studies.load_study(path)
+    # The base point (dark) x 2 methods, rough_low x 2, rough_high with pbrfit only.
+    assert [(r.corpus, r.method) for r in study.runs] == [
+        ("dark", "pbrfit"), ("dark", "tutorial"), ("rough_low", "pbrfit"), ("rough_low", "tutorial"),
+        ("rough_high", "pbrfit")]
+    assert len({r.id for r in study.runs}) == 5 and not any(r.invalid for r in study.runs)
+    low = study.runs[2]
+    case_config, needs_scene = corpus.study_config("rough_low")
+    assert needs_scene and "scene_dict" not in low.data["scene"], "a function travels in no config"
+    assert low.data["fit"]["params"] == case_config["fit"]["params"] == ["roughness"]
+    assert low.data["fit"]["seconds"] == corpus.SECONDS  # the corpus runner's budget, unless overridden
+    assert low.data["target"]["resolution"] == 16 and low.data["fit"]["spp"] == 2  # study, then value overrides
+    assert low.source == "corpus:rough_low" and low.base_dir == str(tmp_path.resolve())
+    # The same case under a study file elsewhere is a different run only through its folder.
+    assert studies.run_id(low.data, low.base_dir, None, "rough_low") == low.id
+    assert studies.run_id(low.data, low.base_dir, None, "rough_high") != low.id
+
+
+@pytest.mark.parametrize("head, body, message", [
+    ('corpus = "drak"\n', "", "no corpus case 'drak' (did you mean 'dark'?)"),
+    ('corpus = "dark"\nbase = "x.toml"\n', "", "both base and corpus"),
+    ('corpus = "dark"\n', '[grid]\ncase = [{ label = "a", methods = ["fast"] }]\n[methods.pbrfit]\n', "no method 'fast'"),
+    ('corpus = "dark"\n', '[grid]\ncase = [{ label = "a", corpus = 3 }]\n', "corpus must name a corpus case"),
+    ('corpus = "dark"\noverrides = { speed = 1 }\n', "", "study.overrides: 'speed' is not a dotted key"),
+])
+def test_corpus_study_mistakes_are_one_line(tmp_path, capsys, head, body, message):
+    from fitting.cli import main
+
+    path = write_corpus_study(tmp_path, body, head=head)
+    assert main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"pbrfit: error: {path}: ") and message in err and "\n" not in err, err
+
+
+def test_a_procedural_corpus_case_runs_on_the_cluster(tmp_path):
+    # The dark case's scene is a Python function: each worker rebuilds it from the case's name.
+    path = write_corpus_study(tmp_path, TINY_CORPUS + "[methods.pbrfit]\n[methods.tutorial]\nbaseline = true\n"
+                              "baseline_resolution = 16\n")
+    studies.run_study(path, tmp_path / "out", workers=2, progress=False, charts=False)
+    table = pd.read_parquet(tmp_path / "out" / "results.parquet")
+    assert list(table["status"]) == ["completed", "completed"], table[["status", "message"]]
+    assert (table["iterations"] == 4).all() and table["error"].between(0, 1).all()
+    assert table["error_initial"].between(0.05, 1).all(), "the dark case's metallic must start away from its truth"
+    for rid in table["id"]:
+        assert json.loads((tmp_path / "out" / "runs" / rid / "run.json").read_text())["corpus"] == "dark"
+
+
+STUDY_FILES = sorted((ROOT / "studies").glob("*.toml")) + sorted((ROOT / "studies" / "small").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", [p for p in STUDY_FILES if "[study]" in p.read_text()],
+                         ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_projects_study_files_set_no_refused_option(path):
+    from fitting.corpus import CaseUnavailable, case
+
+    for name in ("waterbottle_sky", "metalness", "bump"):
+        try:
+            case(name)
+        except CaseUnavailable:
+            pytest.skip(f"the course's assets are absent (corpus case {name})")
+    study = studies.load_study(path)
+    refused = [(r.axes, r.invalid) for r in study.runs if r.invalid]
+    assert not refused, refused[:3]

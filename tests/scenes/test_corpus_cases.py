@@ -1,4 +1,5 @@
-"""The corpus of fitting cases (benchmarks/corpus_cases.py) and its atlas mesh (scenes.meshes.AtlasSphere):
+"""The corpus of fitting cases (fitting/corpus.py, re-exported by benchmarks/corpus_cases.py) and its atlas mesh
+(scenes.meshes.AtlasSphere):
 each case builds and renders, and each truth is what its case claims to be; the runner reads the fitter's
 uncertainty fields when present and says n/a when absent."""
 import itertools

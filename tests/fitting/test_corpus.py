@@ -1,0 +1,50 @@
+"""The corpus in the package (fitting/corpus.py): what a study reads by a case's name.
+
+The cases themselves (their truths, scenes and views) are tested in tests/scenes/test_corpus_cases.py.
+"""
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib
+from pathlib import Path
+
+import pytest
+
+import materials  # noqa: F401  (first: libLLVM and the variant)
+from fitting import config_from_dict, corpus
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("name, example", [("metalness", "metalness.toml"), ("bump", "bump_height.toml")])
+def test_the_real_cases_keep_their_examples_views(name, example):
+    # The package has no examples/ folder once installed, so the cases hold a copy of their [target].
+    on_disk = tomllib.loads((ROOT / "examples" / example).read_text())["target"]
+    assert corpus.EXAMPLE_TARGETS[example] == on_disk
+
+
+def test_study_config_is_toml_shaped_and_the_scene_function_comes_back_by_name():
+    data, needs_scene = corpus.study_config("piecewise")
+    assert needs_scene and "scene_dict" not in data["scene"]
+    assert data["fit"] == {"params": ["roughness", "metallic"], "seconds": corpus.SECONDS,
+                           "iterations": corpus.ITERATIONS}
+    data["fit"]["seconds"] = 1.0  # a copy: the cached case is untouched
+    assert corpus.study_config("piecewise")[0]["fit"]["seconds"] == corpus.SECONDS
+    function = corpus.scene_function("piecewise")
+    assert callable(function) and function is corpus.scene_function("piecewise")
+    scene = function()
+    assert scene["ball"]["bsdf"]["type"] == "gltf_pbr" and scene is not function(), "a fresh dict per scene"
+    config = config_from_dict({**data, "scene": {**data["scene"], "scene_dict": function}})
+    assert config.fit.params == ["roughness", "metallic"]
+
+
+def test_an_unknown_case_is_named_with_the_nearest():
+    with pytest.raises(corpus.CaseUnavailable, match=r"no corpus case 'piecewse' \(did you mean 'piecewise'\?\)"):
+        corpus.case("piecewse")
+
+
+def test_the_benchmarks_module_reexports_the_package():
+    from benchmarks import corpus_cases
+
+    assert corpus_cases.cases is corpus.cases and corpus_cases.case_dark is corpus.case_dark
+    assert set(corpus_cases.cases()) == set(corpus.cases()) and len(corpus.cases()) == 20
