@@ -2,8 +2,9 @@
 
 Every case is a plain config table as ``fitting.config_from_dict`` reads it, and it sets only
 ``[scene]``, ``[target]`` and the fitted ``params``; the runner (``benchmarks/corpus.py``, or a study
-naming the case: ``corpus = "dark"`` in docs/studies.md) adds the time budget. Nothing here tunes the method (no ladder, rate or lighting per case): the method's
-defaults must do the rest, as they must on a user's asset.
+naming the case: ``corpus = "dark"``, docs/studies.md) adds the time budget. Nothing here tunes the
+method (no ladder, rate or lighting per case): the method's defaults must do the rest, as they must on
+a user's asset.
 
 Procedural cases (no asset needed; every truth is generated here, seeded):
 
