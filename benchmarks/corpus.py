@@ -55,10 +55,13 @@ class UsageError(Exception):
 
 
 # ---------------------------------------------------------------- one case
-def case_table(case: dict, seconds: float) -> dict:
-    """The case's config with the budget added, and nothing else."""
+def case_table(case: dict, seconds: float, steps: int | None = None) -> dict:
+    """The case's config with the budget added, and nothing else (``steps``: a step count instead of seconds)."""
     table = {name: dict(value) for name, value in case["config"].items()}
-    table["fit"].update(seconds=float(seconds), iterations=ITERATIONS, progress=False)
+    if steps:
+        table["fit"].update(seconds=1e6, iterations=int(steps), progress=False)
+    else:
+        table["fit"].update(seconds=float(seconds), iterations=ITERATIONS, progress=False)
     return table
 
 
@@ -109,19 +112,24 @@ def param_record(entry: dict, baseline_rmse) -> dict:
             "above_start": bool(ours is not None and start is not None and ours > start)}
 
 
-def run_case(name: str, case: dict, seconds: float, out: Path) -> dict:
-    """Fit one case with pbrfit and with the tutorial loop, each for ``seconds``; return its record."""
+def run_case(name: str, case: dict, seconds: float, out: Path, steps: int | None = None) -> dict:
+    """Fit one case with pbrfit and with the tutorial loop, each for ``seconds``; return its record.
+    ``steps``: pbrfit runs that many steps instead (a loaded machine changes only the seconds), and the
+    tutorial loop runs for the seconds pbrfit took."""
     from fitting import config_from_dict, fit
     from fitting.baseline import baseline_fit
 
-    table = case_table(case, seconds)
-    print(f"\n== {name}: {case['title']} ({seconds:g} s per method)", flush=True)
+    table = case_table(case, seconds, steps)
+    budget = f"{steps} pbrfit steps, the tutorial loop for as long" if steps else f"{seconds:g} s per method"
+    print(f"\n== {name}: {case['title']} ({budget})", flush=True)
     t0 = time.perf_counter()
     ours = fit(config_from_dict(table), out / name, overwrite=True)
     report = ours.report
     setup = time.perf_counter() - t0 - report["seconds"]
     print(f"pbrfit: {ours.status}, {report['iterations']} steps in {report['seconds']:.1f} s "
           f"(set-up, targets, compile and outputs {setup:.1f} s)", flush=True)
+    if steps:
+        seconds = report["seconds"]
     base = baseline_fit(config_from_dict(table), seconds)
     print(f"tutorial loop: {base['steps']} steps in {base['seconds']:.1f} s", flush=True)
     params = {pname: param_record(entry, base["final"].get(pname))
@@ -275,6 +283,8 @@ def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cases", help="comma-separated case names (default: all)")
     parser.add_argument("--seconds", type=float, help=f"budget per case and method (default {corpus_cases.SECONDS:g})")
+    parser.add_argument("--steps", type=int, help="a step count for pbrfit instead of the seconds (the tutorial "
+                        "loop then runs for the seconds pbrfit took)")
     parser.add_argument("--out", default=str(OUT), help="the fits' output folders (one per case)")
     parser.add_argument("--results", default=str(RESULTS), help="where corpus.json and corpus.png go")
     parser.add_argument("--list", action="store_true", help="list the cases and exit")
@@ -301,7 +311,8 @@ def main(argv=None) -> int:
     seconds = args.seconds or corpus_cases.SECONDS
     machine = f"{os.cpu_count()}-core CPU ({platform.processor() or platform.machine()}), {mi.variant()}"
     command = "python benchmarks/corpus.py" + "".join(
-        f" {flag} {value}" for flag, value in (("--cases", args.cases), ("--seconds", args.seconds)) if value)
+        f" {flag} {value}" for flag, value in (("--cases", args.cases), ("--seconds", args.seconds),
+                                                 ("--steps", args.steps)) if value)
     records, skipped = {}, []
     data = {"benchmark": "corpus", "command": command, "machine": machine, "mitsuba": mi.__version__,
             "seconds_per_case": seconds, "full_budget": corpus_cases.SECONDS, "targets": TARGETS,
@@ -313,7 +324,7 @@ def main(argv=None) -> int:
             print(f"\n== {name}: skipped (shared asset missing)", flush=True)
             continue
         try:
-            records[name] = run_case(name, case, seconds, Path(args.out))
+            records[name] = run_case(name, case, seconds, Path(args.out), args.steps)
         except Exception as error:  # noqa: BLE001  (one failing case must not lose the others' figures)
             first = " ".join(str(error).split()) or type(error).__name__
             records[name] = {"title": case["title"], "kind": case["kind"], "error": f"{type(error).__name__}: {first}"}

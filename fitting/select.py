@@ -22,7 +22,8 @@ every parameter as a map, each parameter's candidates are tried in turn, the oth
 choice, and a candidate replaces the current choice when its loss is not larger (a simpler candidate wins
 a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). A
 parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
-its start (``NO_EVIDENCE``). The report gives, per parameter, the model chosen, the regions it uses, and
+its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
+standard errors. The report gives, per parameter, the model chosen, the regions it uses, and
 every candidate's loss.
 """
 from __future__ import annotations
@@ -202,6 +203,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     best_loss = judge.loss(best, dof(chosen))
     evidence = {fp.name: {chosen[fp.key].label: best_loss} for fp in problem.fitted}
     standard_errors = {fp.name: {} for fp in problem.fitted}
+    overruled = set()
     for fp in problem.fitted:
         for candidate in options[fp.key][1:]:
             trial = dict(chosen, **{fp.key: candidate})
@@ -213,9 +215,18 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
         if no_evidence.get(fp.key) and chosen[fp.key].model != "held":
-            chosen = dict(chosen, **{fp.key: options[fp.key][-1]})
-            best = judge.residuals(current(chosen))
-            best_loss = judge.loss(best, dof(chosen))
+            # The curvature says the views barely constrain it; the renders get the last word: a fitted value
+            # whose loss beats the start's by more than two standard errors is evidence (seen in a study: a
+            # grey sphere's metallic held at 0.5 where the views preferred the fit's 0.0042 to 0.0121).
+            held_loss = evidence[fp.name].get("held")
+            margin = 2.0 * standard_errors[fp.name].get("held", 0.0)
+            if held_loss is not None and held_loss - best_loss > margin:
+                no_evidence[fp.key] = False
+                overruled.add(fp.key)
+            else:
+                chosen = dict(chosen, **{fp.key: options[fp.key][-1]})
+                best = judge.residuals(current(chosen))
+                best_loss = judge.loss(best, dof(chosen))
     refitted = set()
     if refit_with is not None:
         # Each map's best model of few degrees of freedom (by the evidence above), refitted on the views, all
@@ -254,6 +265,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             entry["refitted"] = True
         if no_evidence.get(fp.key):
             entry["note"] = "the views carry less information about it than its range does: kept at its start"
+        elif fp.key in overruled:
+            entry["note"] = ("its curvature says the views barely constrain it, but they prefer the fitted value "
+                             "to the start by more than two standard errors: kept")
         report[fp.name] = entry
     sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
     return current(chosen), report, sigmas
