@@ -123,13 +123,15 @@ class Latents:
         return (np.sqrt(var) * slope).reshape(fp.shape_at(self.levels[key]))
 
     def set_level(self, fp: FittedParam, level: int):
-        """Move a map to ladder ``level``: latent and average upsampled bilinearly (a rare host round trip);
-        Adam's moments are reset (measured: better than carrying them over, docs/fitting.md)."""
+        """Move a map to ladder ``level``: latent and average upsampled bilinearly, within the map's UV islands
+        where it has several (a rare host round trip); Adam's moments are reset (measured: better than
+        carrying them over, docs/fitting.md)."""
         key = fp.key
         if fp.kind != "map" or level == self.levels[key]:
             return
         shape = fp.shape_at(level)
-        latent = resize(np.asarray(dr.detach(self.adam[key]).numpy(), np.float64), shape[:2])
+        resample = resize if fp.islands is None else fp.islands.resize
+        latent = resample(np.asarray(dr.detach(self.adam[key]).numpy(), np.float64), shape[:2])
         avg = self.averages[key]
         self.levels[key] = level
         self.set_latent(key, latent)
@@ -137,7 +139,7 @@ class Latents:
         # The average carries over: the answer stays smooth across the switch, where the new level's first
         # noisy steps would otherwise be all there is to report.
         self.averages[key] = None if avg is None else mi.TensorXf(
-            np.ascontiguousarray(resize(np.asarray(avg.numpy(), np.float64), shape[:2]), np.float32))
+            np.ascontiguousarray(resample(np.asarray(avg.numpy(), np.float64), shape[:2]), np.float32))
 
     # -------------------------------------------------------------- checkpoints
     def to_arrays(self) -> dict:

@@ -273,7 +273,8 @@ class FitRun:
                      "offset_invariant": fp.offset_invariant}
             if fp.kind == "map":
                 entry.update(ladder=fp.levels, resolution=list(fp.shape_at(self.latents.levels[fp.key])[:2]),
-                             metric_resolution=list(fp.metric_shape), texture_resolution=list(fp.full_shape[:2]))
+                             metric_resolution=list(fp.metric_shape), texture_resolution=list(fp.full_shape[:2]),
+                             uv_islands=1 if fp.islands is None else fp.islands.count)
             else:
                 entry["value"] = answers[fp.key].tolist()
             if fp.name in errors:

@@ -103,6 +103,8 @@ class FittedParam:
     #: A sibling scene key whose value follows the map's width, and its value at the full width.
     companion_key: str | None = None
     companion_base: float | None = None
+    #: The map's UV islands at its finest level (``fitting.islands.IslandAtlas``); None: one island, or none.
+    islands: object | None = None
 
     @property
     def offset_invariant(self) -> bool:
@@ -129,7 +131,7 @@ class FittedParam:
             return value.reshape(-1, value.shape[-1]).mean(axis=0)[: self.channels]
         if value.ndim == 2:
             value = value[..., None]
-        phys = resize(value, target[:2])
+        phys = (resize if self.islands is None else self.islands.resize)(value, target[:2])
         return phys if phys.shape[2] == self.channels else np.resize(phys[..., :1], target)
 
     def scene_value(self, physical):
@@ -146,6 +148,14 @@ class FittedParam:
             flat = physical.array
             return mi.Color3f(*[dr.gather(mi.Float, flat, min(i, self.channels - 1)) for i in range(3)])
         return mi.Float(physical.array)
+
+    def render_value(self, physical):
+        """``scene_value`` of the map as the fit renders it: a coarse level of a map with several UV islands is
+        upsampled to the finest level within its islands (``fitting.islands``), so that the renderer's
+        bilinear lookup never blends two islands' texels; any other value as ``scene_value``."""
+        if self.islands is not None and self.kind == "map":
+            physical = self.islands.to_fine(physical)
+        return self.scene_value(physical)
 
     def companion_value(self, width: int) -> float:
         """The companion's value for this map at ``width`` texels across (e.g. bump's per-texel scale)."""

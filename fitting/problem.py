@@ -25,6 +25,7 @@ import numpy as np
 import mitsuba as mi
 
 from .config import ConfigError, FitConfig
+from .islands import atlas_for
 from .metrics import map_rmse, resolved_mask
 from .params import FittedParam, build_params, check_start_values, fittable_keys, resolve
 from .resample import choose_finest, ladder, level_shape, resize
@@ -108,6 +109,8 @@ class Problem:
             else:
                 finest = min(int(settings.max_resolution), max(fp.full_shape[:2]))
             fp.levels = ladder(settings.start_resolution, finest)
+            if fp.kind == "map":
+                fp.islands = atlas_for(shapes, level_shape(fp.levels[-1], fp.full_shape))
             fp.metric_shape = level_shape(settings.metric_resolution or fp.levels[-1], fp.full_shape)
             fp.coverage = splat_counts(uv, level_shape(fp.levels[-1], fp.full_shape))
             fp.metric_coverage = splat_counts(uv, fp.metric_shape)
@@ -127,12 +130,16 @@ class Problem:
         return fp.start_value(0.5 * (fp.mapping.lo + fp.mapping.hi), 0)
 
     def put(self, values: dict, widths: dict | None = None):
-        """Set scene values {key: Dr.Jit value}; maps' companions follow their widths {key: texels}."""
+        """Set scene values {key: Dr.Jit value}; maps' companions follow their widths {key: texels}, or the
+        width of the map put (a coarse level of an atlas is put at the finest level's width)."""
         for fp in self.fitted:
             if fp.key in values:
                 self.params[fp.key] = values[fp.key]
             if fp.companion_key and widths and fp.key in widths:
-                self.params[fp.companion_key] = mi.Float(fp.companion_value(widths[fp.key]))
+                width = widths[fp.key]
+                if fp.islands is not None and fp.key in values:
+                    width = int(values[fp.key].shape[1])
+                self.params[fp.companion_key] = mi.Float(fp.companion_value(width))
         self.params.update()
 
     def put_physical(self, physical: dict):
@@ -141,9 +148,9 @@ class Problem:
         for fp in self.fitted:
             if fp.key in physical:
                 array = np.asarray(physical[fp.key], np.float32)
-                values[fp.key] = fp.scene_value(mi.TensorXf(np.ascontiguousarray(array)))
+                values[fp.key] = fp.render_value(mi.TensorXf(np.ascontiguousarray(array)))
                 if fp.kind == "map":
-                    widths[fp.key] = array.shape[1]
+                    widths[fp.key] = array.shape[1]  # put() takes an atlas map's width from its value
         self.put(values, widths)
 
     def render(self, sensor, spp: int, seed: int) -> np.ndarray:

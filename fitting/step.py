@@ -96,7 +96,7 @@ class ViewLoss:
         """Each latent's scene value (attached to the latent) and a detached, gradient-tracking copy of it."""
         values, leaves = {}, {}
         for fp in self.problem.fitted:
-            value = fp.scene_value(fp.mapping.forward(latents[fp.key]))
+            value = fp.render_value(fp.mapping.forward(latents[fp.key]))
             leaf = dr.detach(value)
             dr.enable_grad(leaf)
             values[fp.key], leaves[fp.key] = value, leaf
