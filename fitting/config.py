@@ -201,6 +201,9 @@ class FitSettings:
     divergence_factor: float = 20.0
     #: Resolution at which map errors are measured (None: the finest fitted resolution).
     metric_resolution: int | None = None
+    #: Resample and render maps within their meshes' UV islands (fitting/islands.py). Off by default: measured
+    #: better on WaterBottle but worse on the atlas case's roughness (docs/fitting.md).
+    islands: bool = False
     #: Show a progress bar.
     progress: bool = True
 
@@ -471,6 +474,7 @@ def _check_fit(f: FitSettings, synthetic: bool, check: _Checker):
                           ("representation", REPRESENTATIONS)):
         check.choice(f"fit.{name}", getattr(f, name), options)
     check.flag("fit.progress", f.progress)
+    check.flag("fit.islands", f.islands)
 
 
 def _check_ranges(f: FitSettings, check: _Checker) -> dict:

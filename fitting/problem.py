@@ -109,7 +109,7 @@ class Problem:
             else:
                 finest = min(int(settings.max_resolution), max(fp.full_shape[:2]))
             fp.levels = ladder(settings.start_resolution, finest)
-            if fp.kind == "map":
+            if fp.kind == "map" and settings.islands:
                 fp.islands = atlas_for(shapes, level_shape(fp.levels[-1], fp.full_shape))
             fp.metric_shape = level_shape(settings.metric_resolution or fp.levels[-1], fp.full_shape)
             fp.coverage = splat_counts(uv, level_shape(fp.levels[-1], fp.full_shape))

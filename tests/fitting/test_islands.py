@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from fitting import fit
 from fitting.islands import IslandAtlas, atlas_for, rasterise, triangle_islands
 from fitting.resample import resize
-from scenes.meshes import AtlasSphere, make_mesh, quad
+from scenes.meshes import AtlasSphere, quad
 
 from fit_fixtures import make_config
 
@@ -206,7 +206,7 @@ def test_fit_on_an_atlas_mesh_renders_coarse_levels_within_islands(tmp_path):
             "roughness": bitmap_texture(roughness, "linear", 1)}
     scene = {"ball": sphere.mesh("ball", bsdf)}
     config = make_config(scene, ["roughness"], res=16, views=4, iterations=8, start_resolution=4,
-                         max_resolution=16)
+                         max_resolution=16, islands=True)
     result = fit(config, tmp_path / "out")
     assert result.status == "completed"
     entry = result.report["params"]["roughness"]
@@ -226,9 +226,13 @@ def test_problem_gives_an_atlas_map_its_islands_and_renders_coarse_levels_at_the
 
     sphere = AtlasSphere(patches=1, gutter=0.12, quads=2, seed=1)
     bsdf = {"type": "principled", "roughness": bitmap_texture(np.full((16, 16, 1), 0.4, np.float32), "linear", 1)}
-    config = make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=2,
-                         start_resolution=4, max_resolution=16)
-    problem = Problem.build(config)
+
+    def config(**options):
+        return make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=2,
+                           start_resolution=4, max_resolution=16, **options)
+
+    assert Problem.build(config()).fitted[0].islands is None, "off by default (docs/fitting.md)"
+    problem = Problem.build(config(islands=True))
     fp = problem.fitted[0]
     assert fp.islands is not None and fp.islands.count == 6
     latents = Latents(problem.fitted, 0.8, 0.99)
@@ -236,3 +240,10 @@ def test_problem_gives_an_atlas_map_its_islands_and_renders_coarse_levels_at_the
     render_loss(problem, latents, [0, 1], 2, 0, 0, losses.l2)
     assert tuple(problem.params[fp.key].shape)[:2] == fp.islands.fine_shape, "a coarse level is put at the finest"
     assert np.any(dr.grad(latents.latent(fp.key)).numpy() != 0), "the gradient reaches the coarse latent"
+
+
+def test_the_switch_must_be_a_boolean():
+    from fitting import ConfigError
+
+    with pytest.raises(ConfigError, match="fit.islands"):
+        make_config({"ball": quad("ball")}, ["roughness"], islands="yes")
