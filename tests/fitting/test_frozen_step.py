@@ -66,5 +66,6 @@ def test_frozen_fits_run_twice_and_match_the_traced_fit():
                                    err_msg=f"{frozen} differs from {traced}")
         np.testing.assert_allclose(runs[frozen]["loss"], runs[traced]["loss"], rtol=1e-3,
                                    err_msg=f"{frozen}'s losses differ from {traced}'s")
-    # And the fit moved: a test of equal numbers must not pass on maps that never left their start.
-    assert np.ptp(runs["ladder"]["map"]) > 1e-3
+    # And the fit moved: a test of equal numbers must not pass on maps that never left their start (0.5, the
+    # middle of the range; after 8 steps the model chosen may be a constant, so its spread is not the test).
+    assert np.max(np.abs(np.asarray(runs["ladder"]["map"]) - 0.5)) > 1e-3
