@@ -7,8 +7,9 @@ A *partition* labels the texels of a grid (``Partition``); where it comes from:
   ``COLOUR_COUNTS`` cluster counts. Materials are often painted region by region, and a roughness or
   metalness that changes where the colour changes is the common case (WaterBottle: 8 clusters of its base
   colour explain its metallic map to 0.019 RMSE);
-- UV islands, and the shapes that share the material (``fitting.islands`` where it is available): an
-  island is often one part of the object.
+- the UV islands of the meshes that carry the map (``fitting.islands`` finds them), and the meshes
+  themselves where several share the material: an island or a glTF primitive is often one part of the
+  object.
 
 From a fitted map ``a`` with per-texel sigma ``s``, the per-region constants are the weighted least-squares
 solution of ``a ≈ F m`` (``F``: each map texel's share of each region, a texel straddling a border belongs
@@ -181,13 +182,28 @@ def partitions(problem, fp, answers: dict, seed: int = 0) -> list[Partition]:
             if partition is not None and partition.count not in seen:
                 seen.add(partition.count)
                 found.append(partition)
-    try:
-        from . import islands
-    except ImportError:  # the island labelling is optional
-        islands = None
-    if islands is not None and hasattr(islands, "partitions_for"):
-        found.extend(islands.partitions_for(problem, fp, grid))
+    found.extend(mesh_partitions(problem, fp, grid))
     return [p for p in found if 2 <= p.count <= MAX_REGIONS]
+
+
+def mesh_partitions(problem, fp, grid) -> list[Partition]:
+    """The UV islands of the meshes that carry ``fp`` (``fitting.islands``), and the meshes themselves where
+    several share the material (a glTF primitive is often one part: a cap, a label), on ``grid``."""
+    from .islands import mesh_uv_triangles, rasterise, triangle_islands
+    from .views import shapes_for_key
+
+    shapes = [s for s in shapes_for_key(problem.scene, fp.key) if len(mesh_uv_triangles([s]))]
+    if not shapes:
+        return []
+    found = []
+    triangles = mesh_uv_triangles(shapes)
+    islands = rasterise(triangles, triangle_islands(triangles), grid)
+    found.append(Partition("UV islands", _compact(islands)))
+    if len(shapes) > 1:
+        per_shape = [mesh_uv_triangles([s]) for s in shapes]
+        owner = np.concatenate([np.full(len(t), i) for i, t in enumerate(per_shape)])
+        found.append(Partition("meshes", _compact(rasterise(np.concatenate(per_shape), owner, grid))))
+    return found
 
 
 # ---------------------------------------------------------------- models

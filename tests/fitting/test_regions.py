@@ -83,3 +83,24 @@ def test_a_region_model_recovers_per_region_constants_on_a_two_region_scene():
     assert abs(float(left.mean()) - 0.25) <= 0.02 and abs(float(right.mean()) - 0.6) <= 0.02, (left.mean(),
                                                                                               right.mean())
     assert p["calibration"] >= 0.9
+
+
+def test_uv_islands_are_offered_as_regions_and_match_the_atlas():
+    from fitting.problem import Problem
+    from fitting.regions import label_grid, partitions
+    from scenes.meshes import AtlasSphere
+
+    sphere = AtlasSphere(patches=1, gutter=0.12, quads=2, seed=1)  # 6 islands
+    bsdf = {"type": "principled", "roughness": bitmap_texture(np.full((32, 32, 1), 0.4, np.float32), "linear", 1)}
+    problem = Problem.build(make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=2))
+    fp = problem.fitted[0]
+    found = {p.source: p for p in partitions(problem, fp, {})}
+    assert "base colour" not in found, "a constant base colour offers no clusters"
+    islands = found["UV islands"]
+    assert islands.count == 6 and islands.labels.shape == label_grid(fp.full_shape)
+    truth = sphere.island_map(islands.labels.shape[0])
+    inside = truth >= 0
+    assert np.array_equal(islands.labels >= 0, inside), "gutters are unlabelled"
+    # One label per island of the atlas, and the other way round.
+    pairs = {(int(a), int(b)) for a, b in zip(truth[inside], islands.labels[inside])}
+    assert len(pairs) == 6
