@@ -23,7 +23,7 @@ choice, and a candidate replaces the current choice when its loss is not larger 
 a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). A
 parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
 its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
-standard errors. The report gives, per parameter, the model chosen, the regions it uses, and
+standard errors and ``OVERRULE_MARGIN`` of the loss. The report gives, per parameter, the model chosen, the regions it uses, and
 every candidate's loss.
 """
 from __future__ import annotations
@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .refine import refit
-from .regions import fit_regions, partitions, region_values, shared_map
+from .regions import fit_regions, partitions, region_sigmas, region_values, shared_map
 from .resample import resize
 
 #: Pixels per side of the tiles whose sums give the standard error of a difference (``HeldOutJudge``).
@@ -41,6 +41,8 @@ TILE = 8
 #: A parameter whose single value's sigma is at least this share of the prior's spread has no evidence in the
 #: views (they add less than half the information the range itself gives): it is held at its start.
 NO_EVIDENCE = 0.7
+#: The views overrule ``NO_EVIDENCE`` when the start's loss is above the fit's by this share and two standard errors.
+OVERRULE_MARGIN = 0.05
 
 
 def information_weighted_constant(answer: np.ndarray, sigma: np.ndarray, channels: int) -> np.ndarray:
@@ -163,8 +165,15 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) ->
         shared, shared_sigma = shared_map(best, answer, sigma, lo, hi)
         found.insert(1, Candidate("shared", shared, shared_sigma, int(answer.size), best.partition.name))
     const = information_weighted_constant(answer, sigma, fp.channels)
-    const_sigma = (np.broadcast_to(np.asarray(constant_sigma[fp.key], np.float64).reshape(-1)[: fp.channels],
-                                   answer.shape).copy() if constant_sigma and fp.key in constant_sigma else None)
+    const_sigma = None
+    if constant_sigma and fp.key in constant_sigma:
+        # One value's sigma from the views, plus the spread of the map's resolved texels beyond their noise:
+        # a constant answer for a truth that varies must not claim a constant's confidence (measured: a
+        # roughness truth of 0.02-0.05 came out as a constant within 2 sigma at only 48 % of its texels).
+        variance = np.asarray(constant_sigma[fp.key], np.float64).reshape(1, -1)[:, : fp.channels] ** 2
+        whole = np.ones((answer.size // fp.channels, 1))
+        one = region_sigmas(whole, answer, sigma, variance, lo, hi)[0]
+        const_sigma = np.broadcast_to(one, answer.shape).copy()
     found.append(Candidate("constant", np.broadcast_to(const, answer.shape).copy(), const_sigma, fp.channels))
     return found + [held]
 
@@ -218,8 +227,11 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             # The curvature says the views barely constrain it; the renders get the last word: a fitted value
             # whose loss beats the start's by more than two standard errors is evidence (seen in a study: a
             # grey sphere's metallic held at 0.5 where the views preferred the fit's 0.0042 to 0.0121).
+            # Two standard errors, and at least ``OVERRULE_MARGIN`` of the loss: at common random numbers the
+            # standard error is tiny, and a renderer's own small bias must not count (the furnace's white
+            # dielectric renders 0.6 % apart at roughness 0.5 and 0.52).
             held_loss = evidence[fp.name].get("held")
-            margin = 2.0 * standard_errors[fp.name].get("held", 0.0)
+            margin = max(2.0 * standard_errors[fp.name].get("held", 0.0), OVERRULE_MARGIN * best_loss)
             if held_loss is not None and held_loss - best_loss > margin:
                 no_evidence[fp.key] = False
                 overruled.add(fp.key)
@@ -237,6 +249,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if few:
                 proposal[fp.key] = min(few, key=lambda c: (evidence[fp.name][c.label], -ORDER.index(c.model)))
         found = refit(problem, proposal, **refit_with) if proposal else {}
+        refits = {}
         for fp in problem.fitted:
             if fp.key not in found:
                 continue
@@ -246,14 +259,25 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if base.regions is not None:
                 values = region_values(base.labels, found[fp.key], base.regions.partition.count)
                 candidate = replace(candidate, regions=base.regions.with_values(values))
-            trial = dict(chosen, **{fp.key: candidate})
+            refits[fp.key] = candidate
+        # First all together (they were refitted together: one alone beside the others' unrefitted values
+        # can lose where the set wins, as on the ``piecewise`` case), then each alone.
+        names = {fp.key: fp.name for fp in problem.fitted}
+        trials = ([dict(chosen, **refits)] if len(refits) > 1 else []) + \
+                 [dict(chosen, **{key: c}) for key, c in refits.items()]
+        for trial in trials:
+            keys = [k for k in refits if trial[k] is refits[k] and chosen[k] is not refits[k]]
+            if not keys:
+                continue
             squared = judge.residuals(current(trial))
             loss = judge.loss(squared, dof(trial))
-            evidence[fp.name][candidate.label] = loss
-            standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            suffix = "" if len(keys) == 1 else " (with " + ", ".join(names[k] for k in keys) + ")"
+            for key in keys:
+                evidence[names[key]][refits[key].label + suffix] = loss
+                standard_errors[names[key]][refits[key].label + suffix] = judge.standard_error(squared, best)
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
-                refitted.add(fp.key)
+                refitted.update(keys)
     report = {}
     for fp in problem.fitted:
         pick = chosen[fp.key]
