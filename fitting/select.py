@@ -293,8 +293,27 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             entry["note"] = ("its curvature says the views barely constrain it, but they prefer the fitted value "
                              "to the start by more than two standard errors: kept")
         report[fp.name] = entry
+    for fp in problem.fitted:
+        filled = fill_unseen(fp, chosen[fp.key], options[fp.key])
+        if filled is not None:
+            chosen[fp.key], report[fp.name]["unseen_from"] = filled
     sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
     return current(chosen), report, sigmas
+
+
+def fill_unseen(fp, pick: Candidate, options: list):
+    """(candidate, source) for a map whose texels that no fitted view sees take the shared map's value (their
+    region's), or None. No render changes (no fitted pixel sees them), so the judge cannot choose this; but
+    the map goes on into other renderers (``fitted.glb``), where a region's value beats the start's."""
+    shared = next((c for c in options if c.model == "shared"), None)
+    if pick.model != "map" or shared is None or fp.coverage is None:
+        return None
+    unseen = np.asarray(fp.coverage) <= 0
+    if unseen.shape != pick.answer.shape[:2] or not unseen.any():
+        return None
+    answer, sigma = pick.answer.copy(), np.asarray(pick.sigma, np.float64).copy()
+    answer[unseen], sigma[unseen] = shared.answer[unseen], shared.sigma[unseen]
+    return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
 __all__ = ["select_models", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate",

@@ -104,3 +104,27 @@ def test_uv_islands_are_offered_as_regions_and_match_the_atlas():
     # One label per island of the atlas, and the other way round.
     pairs = {(int(a), int(b)) for a, b in zip(truth[inside], islands.labels[inside])}
     assert len(pairs) == 6
+
+
+def test_texels_no_view_sees_take_their_regions_value_in_a_chosen_map():
+    from types import SimpleNamespace
+
+    from fitting.select import Candidate, fill_unseen
+
+    answer = halves(0.2, 0.7, 8).astype(np.float64)
+    answer[:, 6:] = 0.5  # unseen: still at the start
+    sigma = np.full_like(answer, 0.01)
+    sigma[:, 6:] = 0.29
+    coverage = np.ones((8, 8))
+    coverage[:, 6:] = 0
+    labels = np.zeros((8, 8), np.int64)
+    labels[:, 4:] = 1
+    model = fit_regions(Partition("base colour", labels), answer, sigma, 0.0, 1.0)
+    shared, shared_sigma = shared_map(model, answer, sigma, 0.0, 1.0)
+    options = [Candidate("map", answer, sigma, answer.size), Candidate("shared", shared, shared_sigma, answer.size,
+                                                                          "base colour (2)")]
+    pick, source = fill_unseen(SimpleNamespace(coverage=coverage), options[0], options)
+    assert source == "base colour (2)"
+    np.testing.assert_allclose(pick.answer[:, 6:], 0.7, atol=0.01)
+    np.testing.assert_array_equal(pick.answer[:, :6], answer[:, :6])  # seen texels keep the map's values
+    assert fill_unseen(SimpleNamespace(coverage=coverage), options[1], options) is None, "only a chosen map"
