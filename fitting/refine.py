@@ -23,6 +23,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .latents import ADAM_EPSILON
+from .regions import region_values
 from .step import step_seeds
 
 #: Steps of the refit: a few dozen passes over the views are enough for a few values (each step one view).
@@ -31,25 +32,18 @@ STEPS = 64
 FINAL_RATE = 0.05
 
 
-def _layout(candidate, fp):
-    """(values (R, C) numpy physical, texel index (h * w * C) into the flattened values, shape (h, w, C))."""
+def _layout(candidate):
+    """(values (R, C) numpy physical, texel index (h * w * C) into the flattened values, shape (h, w, C));
+    a region model's unlabelled texels (gutters) share one extra row."""
     answer = np.asarray(candidate.answer, np.float64)
     shape = answer.shape
     channels = shape[-1]
     if candidate.model == "constant":
-        values = answer.reshape(-1, channels)[:1]
-        labels = np.zeros(shape[:2], np.int64)
+        labels, count = np.zeros(shape[:2], np.int64), 1
     else:
-        labels = candidate.labels
-        count = int(labels.max()) + 1
-        values = np.empty((count + 1, channels))
-        flat = answer.reshape(-1, channels)
-        for r in range(count):
-            first = np.flatnonzero(labels.ravel() == r)
-            values[r] = flat[first[0]] if first.size else flat.mean(axis=0)
-        unlabelled = np.flatnonzero(labels.ravel() < 0)
-        values[count] = flat[unlabelled[0]] if unlabelled.size else flat.mean(axis=0)
-        labels = np.where(labels >= 0, labels, count)  # the fallback row
+        count = int(candidate.labels.max()) + 1
+        labels, count = np.where(candidate.labels >= 0, candidate.labels, count), count + 1
+    values = region_values(labels, answer, count)
     index = (labels.reshape(-1, 1) * channels + np.arange(channels)).ravel()
     return values, index.astype(np.uint32), shape
 
@@ -61,7 +55,7 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
     targets = [k for k, c in chosen.items() if c.model in ("regions", "constant") and fitted[k].kind == "map"]
     if not targets or not problem.sensors:
         return {}
-    layouts = {key: _layout(chosen[key], fitted[key]) for key in targets}
+    layouts = {key: _layout(chosen[key]) for key in targets}
     problem.put_physical({k: c.answer for k, c in chosen.items() if k not in targets})
     adam = dr.opt.Adam(lr=lr, epsilon=ADAM_EPSILON)
     for key in targets:
