@@ -41,8 +41,9 @@ def _layout(candidate):
     if candidate.model == "constant":
         labels, count = np.zeros(shape[:2], np.int64), 1
     else:
-        count = int(candidate.labels.max()) + 1
-        labels, count = np.where(candidate.labels >= 0, candidate.labels, count), count + 1
+        partition = candidate.regions.partition
+        labels = np.where(partition.labels >= 0, partition.labels, partition.count)
+        count = partition.count + 1
     values = region_values(labels, answer, count)
     index = (labels.reshape(-1, 1) * channels + np.arange(channels)).ravel()
     return values, index.astype(np.uint32), shape

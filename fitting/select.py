@@ -133,7 +133,6 @@ class Candidate:
     sigma: np.ndarray | None
     dof: int
     detail: str = ""
-    labels: np.ndarray | None = None  # regions: the partition's labels (h, w) on the answer's grid
     regions: object = None  # regions: the ``fitting.regions.RegionModel`` it came from
 
     @property
@@ -158,7 +157,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) ->
     for model in models:
         region_answer, region_sigma = model.as_map()
         found.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
-                               model.partition.name, model.partition.labels, model))
+                               model.partition.name, model))
     if models:
         # Sharing follows the partition whose constants leave the least unexplained spread in the texels.
         best = min(models, key=lambda m: float(np.sum(m.shares @ (m.sigma ** 2))))
@@ -257,7 +256,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             candidate = replace(base, detail=(base.detail + ", " if base.detail else "") + "refitted",
                                 answer=found[fp.key])
             if base.regions is not None:
-                values = region_values(base.labels, found[fp.key], base.regions.partition.count)
+                partition = base.regions.partition
+                values = region_values(partition.labels, found[fp.key], partition.count)
                 candidate = replace(candidate, regions=base.regions.with_values(values))
             refits[fp.key] = candidate
         # First all together (they were refitted together: one alone beside the others' unrefitted values
