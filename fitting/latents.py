@@ -24,6 +24,17 @@ from .resample import resize
 ADAM_EPSILON = 1e-12
 
 
+def project_state(adam, key: str, mapping):
+    """Bring ``adam``'s parameter ``key`` back into ``mapping``'s legal set after a step, keeping its moments
+    (a sigmoid latent needs nothing)."""
+    if mapping.name == "sigmoid":
+        return
+    value, promoted, lr, extra = adam.state[key]
+    projected = mi.TensorXf(mapping.project(dr.detach(value)))
+    dr.enable_grad(projected)
+    adam.state[key] = (projected, promoted, lr, extra)
+
+
 class Latents:
     """Latents, their Adam state and averages, keyed by scene key; see the module docstring."""
 
@@ -84,12 +95,7 @@ class Latents:
             self.adam.set_learning_rate({key: dr.opaque(mi.Float, float(rate))})
         self.adam.step()
         for key, fp in self.fitted.items():
-            if fp.mapping.name != "sigmoid":
-                projected = fp.mapping.project(dr.detach(self.adam[key]))
-                value, promoted, lr, extra = self.adam.state[key]
-                projected = mi.TensorXf(projected)
-                dr.enable_grad(projected)
-                self.adam.state[key] = (projected, promoted, lr, extra)
+            project_state(self.adam, key, fp.mapping)
 
     def fold_average(self, decay: float):
         """Fold the current latents into their running averages (the decay ramps up from 0 at a level's start:

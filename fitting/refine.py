@@ -22,7 +22,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .latents import ADAM_EPSILON
+from .latents import ADAM_EPSILON, project_state
 from .regions import region_values
 from .step import step_seeds
 
@@ -85,12 +85,7 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
         dr.backward(loss_fn(image, problem.target_tensors[view]))
         adam.step()
         for key in targets:
-            fp = fitted[key]
-            if fp.mapping.name != "sigmoid":
-                value, promoted, lr_state, extra = adam.state[key]
-                projected = mi.TensorXf(fp.mapping.project(dr.detach(value)))
-                dr.enable_grad(projected)
-                adam.state[key] = (projected, promoted, lr_state, extra)
+            project_state(adam, key, fitted[key].mapping)
         if step >= steps // 2:  # the answer is the mean of the second half's iterates
             n = step - steps // 2 + 1
             for key in targets:

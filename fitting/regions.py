@@ -159,14 +159,6 @@ def base_colour_texture(problem, fp, answers: dict) -> np.ndarray | None:
     return None
 
 
-def nearest_resize(labels: np.ndarray, shape) -> np.ndarray:
-    """Labels resampled to ``shape`` by the nearest texel centre (labels are not averaged)."""
-    h, w = labels.shape
-    ys = np.minimum(((np.arange(shape[0]) + 0.5) * h / shape[0]).astype(int), h - 1)
-    xs = np.minimum(((np.arange(shape[1]) + 0.5) * w / shape[1]).astype(int), w - 1)
-    return labels[ys][:, xs]
-
-
 def partitions(problem, fp, answers: dict, seed: int = 0) -> list[Partition]:
     """The partitions the scene offers for map ``fp`` (see the module docstring), each on ``label_grid``."""
     grid = label_grid(fp.full_shape)
