@@ -327,6 +327,9 @@ def main(argv=None) -> int:
             records[name] = run_case(name, case, seconds, Path(args.out), args.steps)
         except Exception as error:  # noqa: BLE001  (one failing case must not lose the others' figures)
             first = " ".join(str(error).split()) or type(error).__name__
+            cause = error.__cause__ or error.__context__
+            if cause is not None:  # Dr.Jit's loops wrap the real error: "encountered an exception (see above)"
+                first += f" (caused by {type(cause).__name__}: {' '.join(str(cause).split())})"
             records[name] = {"title": case["title"], "kind": case["kind"], "error": f"{type(error).__name__}: {first}"}
             print(f"{name}: failed: {records[name]['error']}", flush=True)
         write_results(Path(args.results), data, records)

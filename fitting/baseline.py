@@ -58,15 +58,18 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
     dr.sync_thread()
 
     history = [{"step": 0, "t": 0.0, "map_error": errors()}]
-    t0 = time.perf_counter()
-    i = 0
+    # The clock counts the steps only: the map errors recorded after each step (host copies of every map,
+    # resampled to the metric grid) are not the loop's work, as pbrfit's metrics are not charged to it either.
+    # (Until this was fixed they were charged: the loop lost a share of its steps to being measured.)
+    elapsed, i = 0.0, 0
     while i < max_steps:
+        t0 = time.perf_counter()
         loss = step(i)
         i += 1
         dr.sync_thread()
-        now = time.perf_counter() - t0
-        history.append({"step": i, "t": now, "loss": loss, "map_error": errors()})
-        if now >= seconds:
+        elapsed += time.perf_counter() - t0
+        history.append({"step": i, "t": elapsed, "loss": loss, "map_error": errors()})
+        if elapsed >= seconds:
             break
     maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in problem.fitted}
     resolved = errors(resolved=True)

@@ -204,6 +204,9 @@ class FitSettings:
     #: Resample and render maps within their meshes' UV islands (fitting/islands.py). Off by default: measured
     #: better on WaterBottle but worse on the atlas case's roughness (docs/fitting.md).
     islands: bool = False
+    #: Start the colour parameters from the targets (fitting/colour_start.py): a few majorise-minimise steps of
+    #: the least squares in them, the others at their start. Measured on TwoSidedPlane's joint fit (docs/fitting.md).
+    colour_start: bool = True
     #: Show a progress bar.
     progress: bool = True
 
@@ -475,6 +478,7 @@ def _check_fit(f: FitSettings, synthetic: bool, check: _Checker):
         check.choice(f"fit.{name}", getattr(f, name), options)
     check.flag("fit.progress", f.progress)
     check.flag("fit.islands", f.islands)
+    check.flag("fit.colour_start", f.colour_start)
 
 
 def _check_ranges(f: FitSettings, check: _Checker) -> dict:

@@ -4,6 +4,7 @@ The parts, each in its module:
 
 - ``Problem`` (problem.py): scene, fitted parameters, views, targets, coverage;
 - ``Latents`` (latents.py): the Dr.Jit latents on ``drjit.opt.Adam``, and their averages;
+- ``colour_start`` (colour_start.py): the colour maps' start from the targets, before the first step;
 - ``render_loss`` (step.py): one differentiable step's loss and gradients;
 - ``FitState`` and the checkpoint (state.py);
 - ``OutputFolder`` and everything written (outputs.py);
@@ -16,7 +17,11 @@ the rate and counts it), else take an Adam step at the scheduled rate and fold
 the latents into their running averages. Every ``checkpoint_every`` steps the
 checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
-are not charged to it.
+are not charged to it, nor is compiling a ladder level's kernels (a throw-away
+step at the new shapes, before the clock resumes: ``compile_seconds``). Charged,
+a compile of several seconds pushed the progress past the next level's start
+during the step that paid for it, and the ladder skipped its levels one step
+each (a 40-s TwoSidedPlane fit spent 20 s in four such steps).
 
 After the last step, ``FitRun.analyse`` gives every texel an uncertainty (uncertainty.py) and keeps,
 per parameter, the simplest model the views support (select.py: the map, one constant, or the start);
@@ -32,6 +37,7 @@ such a value, while its map error was still falling).
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import time
@@ -44,6 +50,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import losses
+from .colour_start import colour_start
 from .config import FitConfig, to_dict
 from .latents import Latents
 from .metrics import psnr
@@ -119,12 +126,26 @@ class FitRun:
         self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.analysis_error = None
+        #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
+        self.compile_seconds = 0.0
+        #: What ``fitting.colour_start`` did before the first step (None: nothing, or a resumed fit).
+        self.colour_start = None
 
     # -------------------------------------------------------------- start / restore
     def start(self):
+        starts = {fp.key: self.problem.start_value(fp) for fp in self.problem.fitted}
         for fp in self.problem.fitted:
-            self.latents.set_physical(fp, self.problem.start_value(fp), 0)
+            self.latents.set_physical(fp, starts[fp.key], 0)
+        # "Above the start" compares with the start the config gives, before the colour start moves it.
         self.state.initial_error = self.problem.map_errors(self.answers())
+        if self.settings.colour_start:
+            found, record = colour_start(self.problem, starts, self.settings.spp, self.settings.seed)
+            for fp in self.problem.fitted:
+                if fp.key in found:
+                    self.latents.set_physical(fp, found[fp.key], 0)
+            if record:  # its renders replace steps: charged to the budget
+                self.state.elapsed += record["seconds"]
+                self.colour_start = {**record, "map_error": self.problem.map_errors(self.answers())}
         self.best = self.latents.snapshot()
 
     def restore(self, meta: dict, arrays: dict, path):
@@ -183,6 +204,7 @@ class FitRun:
         """One step; raises ``_Stop`` when a guard ends the fit."""
         s, state = self.settings, self.state
         t0 = time.perf_counter()
+        changed = False
         for fp in self.problem.fitted:
             level = level_for(self.progress(), fp.levels) if fp.kind == "map" else 0
             if level != self.latents.levels[fp.key]:
@@ -190,6 +212,13 @@ class FitRun:
                 self.best[fp.key] = self.latents.snapshot()[fp.key]
                 state.level_changes.append({"step": state.step, "t": round(state.elapsed, 3), "name": fp.name,
                                             "resolution": fp.levels[level]})
+                changed = True
+        if changed:  # the new shapes' kernels compile off the clock (see the module docstring)
+            spent = time.perf_counter() - t0
+            # Frozen, two: Dr.Jit records a new level again at its first replay (its dry run needs sizes the
+            # first recording did not know); traced, the first trace fills the kernel cache.
+            self.warm_up(attempts=2 if self.view_loss.frozen else 1)
+            t0 = time.perf_counter() - spent
         lr = s.lr * schedule(s.schedule, self.progress(), s.final_lr_fraction) * state.lr_scale
         views = step_views(s.seed, state.step, len(self.problem.sensors), s.views_per_step)
         shares = render_view_losses(self.problem, self.latents, views, s.spp, s.seed, state.step, self.loss_fn,
@@ -212,6 +241,24 @@ class FitRun:
         state.step += 1
         state.consecutive = 0
         self._record(lr, total, views, [share * len(views) for share in shares])
+
+    def warm_up(self, attempts: int = 1) -> float | None:
+        """Throw-away steps at the current shapes (gradients dropped, nothing moved): they trace and compile the
+        step's kernels (or record its frozen body), so that the steps the clock counts only run them. Returns the
+        last attempt's seconds (the second of two is a compiled step's pace)."""
+        if not self.problem.sensors:
+            return None
+        views = step_views(self.settings.seed, 0, len(self.problem.sensors), self.settings.views_per_step)
+        seconds = None
+        for attempt in range(attempts):
+            t0 = time.perf_counter()
+            render_loss(self.problem, self.latents, views, self.settings.spp, self.settings.seed + 999_983 + attempt,
+                        0, self.loss_fn, self.view_loss)
+            self.latents.clear_gradients()
+            dr.sync_thread()
+            seconds = time.perf_counter() - t0
+            self.compile_seconds += seconds
+        return seconds
 
     def _record(self, lr: float, total: float, views: list, view_losses: list):
         """The step's history entry (its loss, and the loss relative to its views' first ones, which the
@@ -312,7 +359,9 @@ class FitRun:
                 "step": "frozen" if self.view_loss.frozen else "traced", "views": len(self.problem.sensors),
                 "held_out_views": len(self.problem.held_sensors), "held_out_psnr": held_psnr, "params": per,
                 "level_changes": state.level_changes, "warnings": warnings,
-                "analysis_seconds": self.analysis_seconds, "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
+                "analysis_seconds": self.analysis_seconds, "compile_seconds": self.compile_seconds,
+                "colour_start": self.colour_start,
+                "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
                 "config": config_print, "history": thinned(state.history)}
 
 
@@ -325,6 +374,9 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
     (extensions and ablations: benchmarks/ablations.py). ``grad_hook(step, grads) -> grads``: a test hook on the
     latent gradients. ``stop_after``: behave as if interrupted (Ctrl-C) after this many steps of this call.
     """
+    # An earlier fit's garbage in this process is freed now, not by the cyclic collector inside one of this fit's
+    # symbolic loops or recordings (fitting/step.py, fitting/colour_start.py: both were seen to fail that way).
+    gc.collect()
     folder = OutputFolder(out_dir, resume, overwrite) if out_dir is not None else None
     writer = _Writer(folder, fingerprint(config))
     with writer:
@@ -425,17 +477,9 @@ class _deferred_interrupt:
 
 
 def _compile(run: FitRun):
-    """Trace and compile the step's kernels before the clock starts (a throw-away step, gradients dropped)."""
-    run.step_seconds = None
-    if run.problem.sensors:
-        views = step_views(run.settings.seed, 0, len(run.problem.sensors), run.settings.views_per_step)
-        for attempt in range(2):  # the second, compiled, gives the pace the progress bar plans with
-            t0 = time.perf_counter()
-            render_loss(run.problem, run.latents, views, run.settings.spp, run.settings.seed + 999_983 + attempt,
-                        0, run.loss_fn, run.view_loss)
-            run.latents.clear_gradients()
-            dr.sync_thread()
-            run.step_seconds = time.perf_counter() - t0
+    """Trace and compile the step's kernels before the clock starts; the second throw-away step, compiled, gives
+    the pace the progress bar plans with."""
+    run.step_seconds = run.warm_up(attempts=2)
 
 
 class _Writer:

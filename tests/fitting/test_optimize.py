@@ -12,7 +12,7 @@ from fitting import losses
 from fitting.views import splat_counts, uv_observations
 from scenes.images import bitmap_texture
 
-from fit_fixtures import make_config, sphere_scene, stripes  # noqa: E402
+from fit_fixtures import make_config, map_config, sphere_scene, stripes  # noqa: E402
 
 
 def test_whole_loss_gradient_matches_finite_differences():
@@ -237,3 +237,31 @@ def test_a_constant_fitted_into_a_texture_is_scored_against_every_texel():
     seen = fp.metric_coverage > 0
     expected = np.sqrt(np.mean((fp.truth_metric[..., 0][seen] - mean) ** 2))
     assert error == pytest.approx(expected, rel=1e-6) and error > 0.15, error
+
+
+def test_a_ladder_levels_compile_is_not_charged_to_the_budget(monkeypatch):
+    """A new ladder level's kernels compile off the clock. Charged, a compile of several seconds (a cold kernel
+    cache on a slow machine) pushed the progress past the next level's start during the step that paid for it:
+    a 40-s TwoSidedPlane fit spent 20 s in four steps and ran each level for one step."""
+    import time
+
+    from fitting.optimize import FitRun
+
+    original = FitRun.warm_up
+    slow = {"calls": 0}
+
+    def slow_warm_up(self, attempts=1):
+        slow["calls"] += 1
+        time.sleep(2.0)  # a compile as long as the whole budget: charged, it would end the fit
+        return original(self, attempts)
+
+    monkeypatch.setattr(FitRun, "warm_up", slow_warm_up)
+    result = fit(map_config(iterations=100_000, seconds=2.0))
+    report = result.report
+    assert result.status == "completed"
+    changes = report["level_changes"]
+    assert [c["resolution"] for c in changes] == [8], changes
+    assert slow["calls"] == 2, "one warm-up before the first step, one at the level change"
+    assert report["seconds"] < 2.0 + 1.0, "the slow warm-ups were charged to the budget"
+    assert report["iterations"] - changes[0]["step"] >= 3, "the finer level ran for a step only"
+    assert report["compile_seconds"] > 0.0
