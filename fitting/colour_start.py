@@ -46,26 +46,9 @@ def colour_params(problem) -> list:
             if fp.color and fp.mapping.lo == 0.0 and fp.name not in init and fp.key not in init]
 
 
-def _put(problem, values: dict, track: list):
-    """Put physical numpy ``values`` {key: array} into the scene; the keys in ``track`` as gradient-tracking
-    leaves (returned), the rest detached."""
-    leaves, widths, scene_values = {}, {}, {}
-    for fp in problem.fitted:
-        array = np.ascontiguousarray(np.asarray(values[fp.key], np.float32))
-        physical = mi.TensorXf(array)
-        if fp.key in track:
-            dr.enable_grad(physical)
-            leaves[fp.key] = physical
-        scene_values[fp.key] = fp.render_value(physical)
-        if fp.kind == "map":
-            widths[fp.key] = array.shape[1]
-    problem.put(scene_values, widths)
-    return leaves
-
-
 def _adjoint_of(problem, values, keys, sensor, spp, seed, adjoint) -> dict:
     """``Jᵀ adjoint`` for the parameters ``keys`` at ``values``: one render and its backward pass."""
-    leaves = _put(problem, values, keys)
+    leaves = problem.put_physical(values, track=keys)
     image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
     dr.backward(dr.sum((image * adjoint).array))
     return {key: np.asarray(dr.grad(leaf).numpy(), np.float64).reshape(np.shape(values[key]))
@@ -74,7 +57,7 @@ def _adjoint_of(problem, values, keys, sensor, spp, seed, adjoint) -> dict:
 
 def _tangent_of(problem, values, keys, sensor, spp, seed) -> np.ndarray:
     """``J 1``: the image's derivative when every texel of the parameters ``keys`` grows by one (forward mode)."""
-    leaves = _put(problem, values, keys)
+    leaves = problem.put_physical(values, track=keys)
     for leaf in leaves.values():
         dr.set_grad(leaf, dr.full(mi.TensorXf, 1.0, leaf.shape))
         dr.enqueue(dr.ADMode.Forward, leaf)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+import drjit as dr
 import mitsuba as mi
 
 from .config import ConfigError, FitConfig
@@ -142,16 +143,22 @@ class Problem:
                 self.params[fp.companion_key] = mi.Float(fp.companion_value(width))
         self.params.update()
 
-    def put_physical(self, physical: dict):
-        """Set numpy physical values {key: array} (no gradients): the answer, for the final renders."""
-        values, widths = {}, {}
+    def put_physical(self, physical: dict, track=()) -> dict:
+        """Set numpy physical values {key: array}: the answer, for the final renders. The keys in ``track`` go in
+        as gradient-tracking leaves, returned {key: leaf}; the rest carry no gradients."""
+        values, widths, leaves = {}, {}, {}
         for fp in self.fitted:
             if fp.key in physical:
                 array = np.asarray(physical[fp.key], np.float32)
-                values[fp.key] = fp.render_value(mi.TensorXf(np.ascontiguousarray(array)))
+                tensor = mi.TensorXf(np.ascontiguousarray(array))
+                if fp.key in track:
+                    dr.enable_grad(tensor)
+                    leaves[fp.key] = tensor
+                values[fp.key] = fp.render_value(tensor)
                 if fp.kind == "map":
                     widths[fp.key] = array.shape[1]  # put() takes an atlas map's width from its value
         self.put(values, widths)
+        return leaves
 
     def render(self, sensor, spp: int, seed: int) -> np.ndarray:
         return np.asarray(mi.render(self.scene, self.params, sensor=sensor, spp=spp, seed=seed).numpy())
