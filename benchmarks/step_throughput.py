@@ -30,6 +30,10 @@ The default run takes about 4 minutes on a 2-core shared CPU (3 rounds at
 
     python benchmarks/step_throughput.py
     python benchmarks/step_throughput.py --sizes 128 --spps 8 --rounds 9 --out /tmp/t.json
+    python benchmarks/step_throughput.py --param base_color --sizes 128 --spps 8 --out /tmp/colour.json
+
+``--param base_color`` fits a 64² base-colour map (a 3-channel texture, whose bitmap stores a copy of the
+map put into it) on a dielectric sphere of roughness 0.4 instead of the roughness map.
 """
 from __future__ import annotations
 
@@ -51,7 +55,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fit_fixtures import make_config, sphere_scene, stripes  # noqa: E402
+from fit_fixtures import colour_sphere_scene, make_config, sphere_scene, stripes  # noqa: E402
 from fitting import optimize  # noqa: E402
 from fitting.optimize import FitRun, _compile  # noqa: E402
 from fitting.problem import Problem  # noqa: E402
@@ -60,9 +64,14 @@ from fitting.step import step_seeds  # noqa: E402
 MAP_RESOLUTION = 64
 
 
-def problem_at(resolution: int, spp: int) -> Problem:
+#: The fitted parameter and its scene: a 1-channel roughness map, or a 3-channel base-colour map.
+SCENES = {"roughness": lambda: sphere_scene(stripes(MAP_RESOLUTION)),
+          "base_color": lambda: colour_sphere_scene(MAP_RESOLUTION)}
+
+
+def problem_at(resolution: int, spp: int, param: str = "roughness") -> Problem:
     """The benchmark's scene at one image size and spp (4 views, targets at 16 spp)."""
-    config = make_config(sphere_scene(stripes(MAP_RESOLUTION)), ["roughness"], res=resolution, views=4,
+    config = make_config(SCENES[param](), [param], res=resolution, views=4,
                          iterations=10 ** 6, spp=spp, views_per_step=1, start_resolution=MAP_RESOLUTION,
                          max_resolution=MAP_RESOLUTION)
     config.scene.max_depth = 3
@@ -87,8 +96,10 @@ class PbrfitStep:
         self.run = FitRun(problem)
         self.run.view_loss.frozen = frozen
         self.run.start()
-        _compile(self.run)
         self.kernels = 0.0
+
+    def compile(self):
+        _compile(self.run)
 
     def __call__(self) -> float:
         before = self.run.state.elapsed
@@ -185,10 +196,17 @@ class TutorialStep:
 
 
 # ---------------------------------------------------------------------------- one setting
-def measure(resolution: int, spp: int, rounds: int) -> dict:
-    problem = problem_at(resolution, spp)
-    pbrfit, traced = PbrfitStep(problem, frozen=True), PbrfitStep(problem, frozen=False)
-    forward, tutorial = ForwardRender(problem, spp), TutorialStep(problem, spp)
+def measure(resolution: int, spp: int, rounds: int, param: str = "roughness") -> dict:
+    # Each step on its own copy of the scene: sharing one, each puts its own values into the others' textures
+    # between their steps (a frozen colour fit's step then took as long as the traced one: 165 against 160 ms,
+    # where on a scene of its own it takes 97 against 119 ms).
+    problem = problem_at(resolution, spp, param)
+    pbrfit, traced = PbrfitStep(problem, frozen=True), PbrfitStep(problem_at(resolution, spp, param), frozen=False)
+    shared = problem_at(resolution, spp, param)
+    forward, tutorial = ForwardRender(shared, spp), TutorialStep(shared, spp)
+    # Compiled after both have started: a colour fit's start renders in forward mode, which Dr.Jit refuses while
+    # another scene holds gradient-tracking values (fitting/colour_start.py), as a compiled step leaves its own.
+    pbrfit.compile(), traced.compile()
     for _ in range(2):  # compile (and record) everything before any clock is read
         forward(), tutorial(), pbrfit(), traced(), traced.split()
     times = {"pbrfit": [], "pbrfit_traced": [], "forward": [], "tutorial": []}
@@ -208,7 +226,7 @@ def measure(resolution: int, spp: int, rounds: int) -> dict:
     recordings = pbrfit.run.view_loss.recordings
     # Each scene is its own set of kernels: let the next setting start from an empty cache.
     pbrfit.run.view_loss.release()
-    del pbrfit, traced, forward, tutorial, problem
+    del pbrfit, traced, forward, tutorial, problem, shared
     dr.flush_malloc_cache()
     return {"resolution": resolution, "spp": spp, "rounds": rounds, "ms": {k: v * 1e3 for k, v in med.items()},
             "ms_all": {k: [round(x * 1e3, 2) for x in v] for k, v in times.items()},
@@ -225,8 +243,13 @@ def main():
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256])
     parser.add_argument("--spps", type=int, nargs="+", default=[2, 8, 32])
     parser.add_argument("--rounds", type=int, default=5, help="timed rounds per setting (3 at 256²)")
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "step_throughput.json")
+    parser.add_argument("--param", choices=sorted(SCENES), default="roughness", help="the fitted map")
+    parser.add_argument("--out", type=Path, help="default: docs/results/step_throughput.json (roughness), "
+                                                 "step_throughput_<param>.json otherwise")
     args = parser.parse_args()
+    if args.out is None:
+        suffix = "" if args.param == "roughness" else f"_{args.param}"
+        args.out = ROOT / "docs" / "results" / f"step_throughput{suffix}.json"
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     rows = []
     print(f"{'size':>5} {'spp':>4} {'pbrfit':>8} {'host':>6} {'traced':>8} {'forward':>8} {'tutorial':>8} "
@@ -234,7 +257,7 @@ def main():
     for resolution in args.sizes:
         for spp in args.spps:
             rounds = min(args.rounds, 3) if resolution >= 256 and args.rounds == 5 else args.rounds
-            row = measure(resolution, spp, rounds)
+            row = measure(resolution, spp, rounds, args.param)
             rows.append(row)
             ms, sp = row["ms"], row["split_ms"]
             print(f"{resolution:>5} {spp:>4} {ms['pbrfit']:8.1f} {row['frozen_host_ms']:6.1f} "
@@ -243,7 +266,7 @@ def main():
                   f"{sp['backward']['wall']:6.1f} {sp['optimiser']['wall']:5.1f} {sp['metrics']['wall']:5.2f}",
                   flush=True)
     record = {"machine": f"{os.cpu_count()}-core {platform.machine()} CPU, shared", "variant": mi.variant(),
-              "scene": f"sphere, {MAP_RESOLUTION}² roughness map, prb depth 3, sky",
+              "scene": f"sphere, {MAP_RESOLUTION}² {args.param} map, prb depth 3, sky", "param": args.param,
               "scatter_reduce_local": bool(dr.flag(dr.JitFlag.ScatterReduceLocal)),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)

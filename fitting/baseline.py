@@ -73,6 +73,11 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
             break
     maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in problem.fitted}
     resolved = errors(resolved=True)
+    # The answer goes back into the scene without gradients: a scene still holding gradient-tracking maps makes
+    # any later forward-mode render in this process fail (fitting/colour_start.py, ``_FORWARD_REFUSED``).
+    for fp in problem.fitted:
+        params[fp.key] = dr.detach(opt[fp.key])
+    params.update()
     return {"history": history, "maps": maps, "steps": i, "seconds": history[-1]["t"],
             "final": history[-1]["map_error"], "rmse_resolved": resolved, "problem": problem}
 

@@ -326,6 +326,8 @@ class FitRun:
     def report(self, status: str, message: str, final: bool, held_psnr: dict, config_print: dict) -> dict:
         state, answers = self.state, self.answers()
         warnings = [self.analysis_error] if self.analysis_error else []
+        if self.colour_start and self.colour_start.get("skipped"):
+            warnings.append(self.colour_start["skipped"])
         errors = self.problem.map_errors(answers)
         resolved = self.problem.map_errors(answers, resolved=True)
         per = {}

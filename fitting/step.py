@@ -62,28 +62,20 @@ class ViewLoss:
     def __init__(self, problem, loss_fn, spp: int, frozen: bool = True):
         self.problem, self.loss_fn, self.spp, self.frozen = problem, loss_fn, spp, frozen
         self._recordings = {}
-        self._copies = {}
 
     def function(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
         values, leaves = self._leaves(latents)
         # Outside the recording: a texture's ``parameters_changed`` inside it crashed a fit (a map fitted at
         # its texture's own resolution, Dr.Jit 1.5.0, docs/performance.md).
         self.problem.put(leaves, widths)
-        if self.frozen and any(self._copied(key, leaf) for key, leaf in leaves.items()):
-            # A 3-channel bitmap stores a copy derived from the leaf put into it (Dr.Jit 1.5's texture under
-            # Mitsuba 3.9's ``bitmap``; a 1-channel one stores the leaf itself). Put outside the recording,
-            # the edge to that copy is outside it too, and a frozen backward pass stops at the copy: every
-            # colour map of a frozen fit stayed at its start (WaterBottle's base colour, through a 40-s joint
-            # fit). Put inside the recording, it crashed (as above). Such a fit traces its steps.
-            self.frozen = False
-        loss, grads = self._render_backward(latents)(scene, leaves, target, sensor, seed, weight)
-        return loss, self._chain(latents, values, grads)
-
-    def _copied(self, key: str, leaf) -> bool:
-        """Whether the scene stores a copy of the leaf put at ``key`` rather than the leaf itself."""
-        if key not in self._copies:
-            self._copies[key] = _indices(self.problem.params[key]) != _indices(leaf)
-        return self._copies[key]
+        loss = self._render_backward(latents)(scene, leaves, target, sensor, seed, weight)
+        # The leaves' gradients are read after the call, not returned by it. A 3-channel bitmap stores a copy
+        # of the leaf put into it (Dr.Jit 1.5's texture under Mitsuba 3.9's ``bitmap``), and the edge from the
+        # leaf to that copy is made here, outside the recording: inside a frozen call the copy's gradient is
+        # not yet on the leaf (``dr.grad(leaf)`` there read zero, and every frozen colour map stayed at its
+        # start), while the frozen call carries it over that edge to the leaf when it returns (measured: the
+        # same maps and losses as the traced step, tests/fitting/test_frozen_step.py).
+        return loss, self._chain(latents, values, {key: dr.grad(leaf) for key, leaf in leaves.items()})
 
     def _render_backward(self, latents: dict):
         """The render-to-leaf-gradient body, frozen once per set of latent shapes (one recording per ladder
@@ -124,7 +116,7 @@ class ViewLoss:
         image = mi.render(scene, self.problem.params, sensor=sensor, seed=seed, spp=self.spp)
         loss = self.loss_fn(image, target) * weight
         dr.backward(loss)
-        return dr.detach(loss), {key: dr.grad(leaf) for key, leaf in leaves.items()}
+        return dr.detach(loss)
 
     @staticmethod
     def _chain(latents: dict, values: dict, grads: dict) -> dict:
@@ -134,15 +126,6 @@ class ViewLoss:
             dr.enqueue(dr.ADMode.Backward, value)
         dr.traverse(dr.ADMode.Backward)
         return {key: dr.grad(latents[key]) for key in latents}
-
-
-def _indices(value) -> tuple:
-    """The JIT variable indices that make up a Dr.Jit value (a tensor's array, a vector's components)."""
-    if isinstance(value, dr.ArrayBase) and dr.is_tensor_v(value):
-        return (value.array.index,)
-    if isinstance(value, dr.ArrayBase) and dr.depth_v(value) > 1:
-        return tuple(i for component in value for i in _indices(component))
-    return (getattr(value, "index", id(value)),)
 
 
 def render_loss(problem, latents, views, spp: int, seed: int, step: int, loss_fn, view_loss: ViewLoss | None = None):

@@ -80,3 +80,49 @@ def test_the_switch_must_be_a_boolean():
     with pytest.raises(ConfigError, match="fit.colour_start must be true or false"):
         config_from_dict({"scene": {"scene_dict": colour_sphere_scene(), "environment": "sky"},
                           "fit": {"params": ["base_color"], "colour_start": "yes"}})
+
+
+def _colour_problem():
+    config = make_config(colour_sphere_scene(), ["base_color"], res=16, views=2, start_resolution=8,
+                         max_resolution=8)
+    problem = Problem.build(config)
+    return problem, {fp.key: problem.start_value(fp) for fp in problem.fitted}
+
+
+def test_a_scene_still_holding_gradient_tracking_maps_skips_the_colour_start_with_a_reason():
+    """Dr.Jit refuses a forward-mode render while another live scene holds a gradient-tracking value put into a
+    bitmap (seen: every joint corpus case after another fit in its process). The start is skipped, the scene
+    put back at its start, and the reason recorded; once that scene is gone, the start runs."""
+    import gc
+
+    import drjit as dr
+    from fit_fixtures import sphere_scene, stripes
+
+    other = Problem.build(make_config(sphere_scene(stripes()), ["roughness"], start_resolution=8, max_resolution=8))
+    rough = other.fitted[0]
+    other.put_physical({rough.key: np.full_like(other.start_value(rough), 0.4)}, track=[rough.key])
+    problem, starts = _colour_problem()
+    found, record = colour_start(problem, starts, spp=8, seed=0)
+    assert found == {} and "skipped" in record["skipped"] and record["params"] == ["base_color"]
+    key = problem.fitted[0].key
+    assert not dr.grad_enabled(problem.params[key])
+    assert np.allclose(np.asarray(problem.params[key].numpy()), 0.5)
+    del other, rough
+    gc.collect()
+    found, record = colour_start(problem, starts, spp=8, seed=0)
+    assert key in found and "skipped" not in record
+
+
+def test_the_tutorial_loop_leaves_its_scene_without_gradient_tracking_maps():
+    """Its answer goes back into the scene detached, so a colour start after it (its result still held) runs."""
+    import drjit as dr
+    from fitting.baseline import baseline_fit
+
+    config = make_config(colour_sphere_scene(), ["base_color"], res=16, views=2)
+    result = baseline_fit(config, seconds=0.2, resolution=8, spp=2, max_steps=3)
+    held = result["problem"]
+    assert result["steps"] >= 1
+    assert not any(dr.grad_enabled(held.params[fp.key]) for fp in held.fitted)
+    problem, starts = _colour_problem()
+    found, record = colour_start(problem, starts, spp=8, seed=0)
+    assert problem.fitted[0].key in found and "skipped" not in record

@@ -24,7 +24,9 @@ def one(frozen, start, top, name="roughness"):
     optimize.FROZEN = frozen
     recordings = []
     scene = sphere_scene(stripes()) if name == "roughness" else colour_sphere_scene()
-    config = make_config(scene, [name], iterations=8, start_resolution=start, max_resolution=top)
+    # The colour start off: only the steps may move the colour map (the start moves it before the first step).
+    config = make_config(scene, [name], iterations=8, start_resolution=start, max_resolution=top,
+                         colour_start=name == "roughness")
     result = fit(config, hooks=(lambda run: recordings.append(run.view_loss.recordings),))
     return {{"status": result.status, "map": result.maps[name].ravel().tolist(),
             "loss": [h["loss"] for h in result.report["history"]], "recordings": recordings,
@@ -37,7 +39,8 @@ for name, start, top in (("at16", 16, 16), ("ladder", 4, 8), ("ladder_again", 4,
     runs[name] = one(True, start, top)
 runs["at16_traced"] = one(False, 16, 16)
 runs["ladder_traced"] = one(False, 4, 8)
-# A 3-channel map: its texture stores a variable derived from the leaf (the gradient must cross that edge).
+# A 3-channel map: its texture stores a copy of the leaf, made outside the recording (the gradient must cross
+# that edge: once every frozen colour map stayed at its start).
 runs["colour"] = one(True, 8, 8, "base_color")
 runs["colour_traced"] = one(False, 8, 8, "base_color")
 print("RESULT" + json.dumps(runs))
@@ -75,8 +78,9 @@ def test_frozen_fits_run_twice_and_match_the_traced_fit():
     # And the fit moved: a test of equal numbers must not pass on maps that never left their start (0.5, the
     # middle of the range; after 8 steps the model chosen may be a constant, so its spread is not the test).
     assert np.max(np.abs(np.asarray(runs["ladder"]["map"]) - 0.5)) > 1e-3
-    # A colour map moved too (once a frozen fit's colour maps stayed at their start while the traced fit's moved):
-    # its texture stores a copy of what is put into it, which a frozen backward pass cannot reach, so that fit
-    # traces its steps; the others replay.
+    # A colour map moved too, by its steps alone (once a frozen fit's colour maps stayed at their start while
+    # the traced fit's moved), and its steps replayed like the others.
     assert np.max(np.abs(np.asarray(runs["colour"]["map"]) - 0.5)) > 1e-3
-    assert runs["colour"]["step"] == "traced" and runs["ladder"]["step"] == "frozen"
+    assert runs["colour"]["step"] == "frozen" and runs["ladder"]["step"] == "frozen"
+    colour = runs["colour"]["recordings"]
+    assert colour[0] <= 2 and colour[-1] == colour[0], f"re-recorded during the colour fit: {colour}"
