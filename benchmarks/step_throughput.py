@@ -4,7 +4,9 @@ One interleaved run on one scene (a sphere with a 64² roughness map under the
 procedural sky, prb at depth 3, one view per step), at 64², 128² and 256² and
 at 2, 8 and 32 spp. At each setting, after everything has been compiled (each
 piece runs twice first), rounds of four are timed in turn, so that a change
-in the shared machine's load hits all three alike:
+in the shared machine's load hits all three alike (each timed on its own copy of
+the scene, and in each round each runs twice untimed right before its timed call,
+as a fit's steps follow one another):
 
 - ``pbrfit``: ``FitRun.step`` as the fit runs it (frozen, the default), timed by
   the fit's own clock (``FitState.elapsed``: metrics are not in it); ``host`` is
@@ -209,13 +211,26 @@ def measure(resolution: int, spp: int, rounds: int, param: str = "roughness") ->
     pbrfit.compile(), traced.compile()
     for _ in range(2):  # compile (and record) everything before any clock is read
         forward(), tutorial(), pbrfit(), traced(), traced.split()
+    warm_recordings = pbrfit.run.view_loss.recordings
     times = {"pbrfit": [], "pbrfit_traced": [], "forward": [], "tutorial": []}
     frozen_kernels, splits = [], []
+    # In each round every one of the four runs twice untimed, then once timed: the frozen step records again
+    # when another of these has run in between (seen: its first call after the traced step's took a recording's
+    # time, in one round of two or three, and as at a level's start, Dr.Jit records once more at the first replay
+    # after that; alone, as in a fit, its recordings stay put: tests/fitting/test_frozen_step.py), and a fit's
+    # steps follow one another. The untimed calls settle that, for all four alike.
+    timed_recordings = 0
     for _ in range(rounds):
+        pbrfit(), pbrfit()
+        before = pbrfit.run.view_loss.recordings
         times["pbrfit"].append(pbrfit())
+        timed_recordings += pbrfit.run.view_loss.recordings - before
         frozen_kernels.append(pbrfit.kernels)
+        traced(), traced()
         times["pbrfit_traced"].append(traced())
+        forward(), forward()
         times["forward"].append(forward())
+        tutorial(), tutorial()
         times["tutorial"].append(tutorial())
         splits.append(traced.split())
     med = {name: statistics.median(values) for name, values in times.items()}
@@ -234,6 +249,7 @@ def measure(resolution: int, spp: int, rounds: int, param: str = "roughness") ->
             "traced_over_forward": med["pbrfit_traced"] / med["forward"],
             "tutorial_over_forward": med["tutorial"] / med["forward"],
             "frozen_host_ms": round(frozen_host * 1e3, 3), "frozen_recordings": recordings,
+            "frozen_recordings_in_timed_calls": timed_recordings,
             "split_ms": {k: ({p: round(x * 1e3, 3) for p, x in v.items()} if isinstance(v, dict) else
                              round(v * 1e3, 3)) for k, v in split.items()}}
 

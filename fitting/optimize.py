@@ -125,6 +125,7 @@ class FitRun:
         #: Filled by ``analyse``: the chosen answers, their sigma, the selection's evidence.
         self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
+        self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
         self.analysis_error = None
         #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
         self.compile_seconds = 0.0
@@ -193,9 +194,11 @@ class FitRun:
                                                   found.constant_sigma,
                                                   refit_with={"loss_fn": self.loss_fn, "spp": max(16, 4 * self.settings.spp),
                                                               "seed": self.settings.seed,
-                                                              "lr": self.settings.constant_lr})
+                                                              "lr": self.settings.constant_lr},
+                                                  whole_variance=found.coupled_whole_variance())
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
+        self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_seconds = time.perf_counter() - t0
@@ -351,6 +354,8 @@ class FitRun:
                 entry.update(self.selection.get(fp.name, {}))
                 if fp.key in self.inflation:
                     entry["coupling_inflation_median"] = self.inflation[fp.key]
+                if fp.key in self.correlation:
+                    entry["neighbour_correlation_median"] = self.correlation[fp.key]
                 warning = warning_for(fp, entry)
                 if warning:
                     warnings.append(warning)

@@ -212,8 +212,13 @@ def shares_of(labels: np.ndarray, count: int, shape) -> np.ndarray:
     return onehot.reshape(-1, count)
 
 
-def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float) -> RegionModel:
-    """Per-region constants of a map (see the module docstring): weighted least squares with a prior."""
+def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float, whole_variance=None) -> RegionModel:
+    """Per-region constants of a map (see the module docstring): weighted least squares with a prior.
+
+    ``whole_variance`` (C,): the variance of the parameter moved as a whole (its own direction, coupled with the
+    material's other parameters: ``fitting.uncertainty``). A region holding a share ``f`` of the map's information
+    is at least that uncertain over ``f``: the least squares treat every texel as independent evidence, and a
+    difference the other parameters absorb is common to all of them."""
     answer = np.asarray(answer, np.float64)
     shape = answer.shape
     channels = shape[-1]
@@ -231,6 +236,10 @@ def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float) -> Re
         rhs = F.T @ (w[:, c] * a[:, c]) + fallback[c] / prior_var
         values[:, c] = np.linalg.solve(normal, rhs)
         variance[:, c] = np.diag(np.linalg.inv(normal))
+        if whole_variance is not None:
+            share = (F.T @ w[:, c]) / max(float(w[:, c].sum()), 1e-300)
+            floor = float(np.ravel(whole_variance)[c]) / np.maximum(share, 1e-12)
+            variance[:, c] = np.minimum(np.maximum(variance[:, c], floor), prior_var)
     values = np.clip(values, lo, hi)
     region_sigma = region_sigmas(F, a, s, variance, lo, hi)
     return RegionModel(partition, values, region_sigma, F, fallback, fallback_sigma, variance)

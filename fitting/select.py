@@ -142,8 +142,10 @@ class Candidate:
         return f"{self.model}: {self.detail}" if self.detail else self.model
 
 
-def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) -> list:
-    """The candidates of one parameter, most complex first (see the module docstring)."""
+def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, whole_variance=None) -> list:
+    """The candidates of one parameter, most complex first (see the module docstring). ``whole_variance``
+    {key: (C,)}: the information's variance of the parameter moved as a whole, coupled with its material's
+    others (``fitting.uncertainty``): the floor of its regions' variances (``fit_regions``)."""
     answer = np.asarray(answer, np.float64)
     start = start_like(problem, fp, answer.shape)
     prior = np.full(answer.shape, (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0))
@@ -155,7 +157,10 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) ->
     if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
         return found + [held]
     lo, hi = fp.mapping.lo, fp.mapping.hi
-    models = [fit_regions(partition, answer, sigma, lo, hi) for partition in partitions(problem, fp, answers)]
+    whole = None
+    if whole_variance and fp.key in whole_variance:
+        whole = np.asarray(whole_variance[fp.key], np.float64).ravel()[: fp.channels]
+    models = [fit_regions(partition, answer, sigma, lo, hi, whole) for partition in partitions(problem, fp, answers)]
     for model in models:
         region_answer, region_sigma = model.as_map()
         found.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
@@ -180,7 +185,8 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma) ->
 
 
 def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None,
-                  value_sigma: dict | None = None, refit_with: dict | None = None) -> tuple[dict, dict, dict]:
+                  value_sigma: dict | None = None, refit_with: dict | None = None,
+                  whole_variance: dict | None = None) -> tuple[dict, dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
     sigma {key: array} of the chosen answers).
 
@@ -199,7 +205,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         if constant_sigma is not None and fp.key in constant_sigma and not fp.offset_invariant:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
-    options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma)
+    options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma,
+                                      whole_variance)
                for fp in problem.fitted}
     judge = HeldOutJudge(problem, spp)
     chosen = {fp.key: options[fp.key][0] for fp in problem.fitted}

@@ -31,9 +31,25 @@ few probes estimate is noisy). Measured on WaterBottle with its base colour unkn
 metallic flipped into the other basin (metal for dielectric) stays confidently wrong: a local curvature cannot
 see another minimum.
 
-Neglected, and why it is acceptable here: correlations between texels (a
-texel shares pixels with its bilinear neighbours; the diagonal approximation
-then understates the joint spread: measured by the calibration on synthetic fits, docs/fitting.md).
+The same holds for each parameter moved as a whole (a constant's one value, a map's mean): the probes' sums over
+every texel of each of a material's parameters (maps and constants) form one ``D x D`` block, and its factor
+widens the constant's sigma (``Uncertainty.whole_inflation``). A region's constant is then at least as uncertain
+as the whole parameter's information, so coupled, over its share of it (``fitting.regions.fit_regions``,
+``Uncertainty.coupled_whole_variance``): without it, a
+region's least squares over its texels, as if each were independent evidence, read TwoSidedPlane's joint metallic
+constant to a sigma far below its 0.031 error (calibration 0.00, docs/fitting.md).
+
+Between neighbouring texels of one map the curvature is not diagonal either: a pixel's lookup blends four
+texels, and where a texel is smaller than what the views resolve, the views pin the mean of a neighbourhood
+but not how it splits among its texels (a sub-pixel stripe, a 256² map seen by 128² views). The same probes give
+the curvature of moving a 2 x 2 tile together, ``1ᵀ H_T 1``; against the sum of its texels' own curvatures its
+ratio is ``1 + 3 rho`` for tiles whose texels are equally correlated (``rho`` = 0: each texel pinned by itself;
+1: only their sum). Both sums are pooled over the 3 x 3 tiles around (``NEIGHBOUR_POOL``: a ratio of a few dozen
+probe products is noisy), and a texel's variance is that tile's marginal under the uniform prior ``p``:
+``[H_T⁻¹]_ii = 1/4 / (h (1 + 3 rho) + p) + 3/4 / (h (1 - rho) + p)`` for ``h`` its own curvature, which is
+``1 / (h + p)`` at ``rho = 0`` and three quarters of the prior's where ``h (1 - rho)`` is small against ``p``
+(``rho`` is capped at 0.999: at most 750 times a texel's own variance). Left out: tiles beyond 2 x 2
+(a texel far below the views' resolution is then still understated by the 2 x 2 marginal's bound).
 """
 from __future__ import annotations
 
@@ -64,6 +80,8 @@ COUPLING_WARNING = 4.0
 #: A metallic map whose regions where a metal and a dielectric render alike (``fitting.flips``) cover this share of
 #: it gets a warning line.
 AMBIGUOUS_WARNING = 0.1
+#: Tiles (2 x 2 texels) pooled on each side when estimating a map's neighbour correlation: (2k+1)² tiles.
+NEIGHBOUR_POOL = 1
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
 IDENTIFIABLE_SIGMA = 0.05
 
@@ -76,6 +94,16 @@ class Uncertainty:
     inflation: dict  # key -> array like the answer: the factor (>= 1) on each variance from the material's other maps
     noise_variance: float  # s², per pixel channel
     seconds: float
+    correlation: dict = None  # key -> array like the answer: rho, each texel's correlation with its 2 x 2 tile
+    whole_inflation: dict = None  # key -> (C,): the factor on the variance of the parameter moved as a whole
+
+    def coupled_whole_variance(self) -> dict:
+        """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
+        (not how far the answer may be from the optimum: a region's share of that is not the whole's over its
+        share of the information)."""
+        factors = self.whole_inflation or {}
+        return {key: np.asarray(value, np.float64) ** 2 * factors.get(key, 1.0)
+                for key, value in self.constant_information.items()}
 
 
 def _leaves(problem, answers: dict):
@@ -110,6 +138,14 @@ def coupled_maps(problem) -> list[list]:
     return [group for group in groups.values() if len(group) > 1]
 
 
+def material_groups(problem) -> list[list]:
+    """The fitted parameters, maps and constants, grouped by material: groups of two or more."""
+    groups = {}
+    for fp in problem.fitted:
+        groups.setdefault(material_of(fp.key), []).append(fp)
+    return [group for group in groups.values() if len(group) > 1]
+
+
 def joint_grid(shapes) -> tuple[int, int]:
     """The coarsest of ``shapes`` (h, w, ...), at most ``JOINT_GRID`` on its longer side."""
     h, w = min(int(shape[0]) for shape in shapes), min(int(shape[1]) for shape in shapes)
@@ -124,6 +160,48 @@ def cell_sums(gradient: np.ndarray, grid) -> np.ndarray:
     g = g.reshape(*g.shape[:2], -1)
     factor = g.shape[0] * g.shape[1] / float(grid[0] * grid[1])
     return (resize(g, grid) * factor).reshape(grid[0] * grid[1], -1)
+
+
+def tile_sums(values: np.ndarray) -> np.ndarray:
+    """(ceil(H/2), ceil(W/2), C): a map's values (H, W, C) summed over its 2 x 2 tiles (an odd edge's last row
+    or column is a tile of its own)."""
+    v = np.asarray(values, np.float64)
+    v = v.reshape(*v.shape[:2], -1)
+    h, w = v.shape[:2]
+    padded = np.zeros((h + h % 2, w + w % 2, v.shape[2]))
+    padded[:h, :w] = v
+    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2, -1).sum(axis=(1, 3))
+
+
+def _pooled(values: np.ndarray, k: int) -> np.ndarray:
+    """Sums over the (2k+1)² neighbourhood of every cell of an (h, w, C) grid (edges: the cells that exist)."""
+    if k <= 0:
+        return values
+    padded = np.pad(values, ((k, k), (k, k), (0, 0)))
+    c = padded.cumsum(axis=0).cumsum(axis=1)
+    c = np.pad(c, ((1, 0), (1, 0), (0, 0)))
+    n = 2 * k + 1
+    return c[n:, n:] - c[:-n, n:] - c[n:, :-n] + c[:-n, :-n]
+
+
+def neighbour_correlation(tile_curvature: np.ndarray, texel_curvature: np.ndarray) -> np.ndarray:
+    """(H, W, C) ``rho`` in [0, 1) of every texel: from its tile's pooled ``1ᵀ H_T 1`` (``tile_curvature``,
+    (ceil(H/2), ceil(W/2), C)) against its texels' pooled own curvatures (``texel_curvature``, (H, W, C))."""
+    texel = np.maximum(np.asarray(texel_curvature, np.float64), 0.0)
+    texel = texel.reshape(*texel.shape[:2], -1)
+    together = _pooled(np.maximum(tile_curvature, 0.0), NEIGHBOUR_POOL)
+    apart = _pooled(tile_sums(texel), NEIGHBOUR_POOL)
+    ratio = np.where(apart > 0, together / np.maximum(apart, 1e-300), 1.0)
+    rho = np.clip((ratio - 1.0) / 3.0, 0.0, 0.999)
+    h, w = texel.shape[:2]
+    return np.repeat(np.repeat(rho, 2, axis=0), 2, axis=1)[:h, :w].reshape(np.shape(texel_curvature))
+
+
+def tile_marginal_variance(h: np.ndarray, rho: np.ndarray, prior: float) -> np.ndarray:
+    """A texel's marginal variance in an equicorrelated 2 x 2 tile: curvature ``h`` each, correlation ``rho``,
+    the uniform prior's precision ``prior`` on every texel (eigenvalues h (1 + 3 rho) + p once, h (1 - rho) + p
+    thrice)."""
+    return 0.25 / (h * (1.0 + 3.0 * rho) + prior) + 0.75 / (h * (1.0 - rho) + prior)
 
 
 def inflation_from_blocks(blocks: np.ndarray, prior: np.ndarray) -> np.ndarray:
@@ -208,8 +286,16 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         grid = joint_grid([shapes[fp.key] for fp in group])
         size = sum(fp.channels for fp in group)
         joint.append((group, grid, np.zeros((grid[0] * grid[1], size, size))))
+    # Each material's parameters moved as wholes (every texel of each together): (keys, channels, block (D, D)).
+    wholes = []
+    for group in material_groups(problem):
+        wholes.append(([fp.key for fp in group], [fp.channels for fp in group],
+                       np.zeros((sum(fp.channels for fp in group),) * 2)))
     # Two independent estimates of the residual's gradient J^T r, summed over the views (see ``offset``).
     gradient = [{key: np.zeros(shape) for key, shape in shapes.items()} for _ in range(GRADIENT_ESTIMATES)]
+    # Each map's 2 x 2 tiles moved together: the product of two independent estimates of their summed gradient.
+    tiles = {fp.key: np.zeros(tile_sums(np.zeros(shapes[fp.key])).shape) for fp in problem.fitted
+             if fp.kind == "map" and min(shapes[fp.key][:2]) >= 2}
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
         renders = []
@@ -243,6 +329,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                     dr.clear_grad(leaf)
             for key in curvature:
                 curvature[key] += grads[0][key] * grads[1][key] / probes
+            for key in tiles:
+                tiles[key] += tile_sums(grads[0][key]) * tile_sums(grads[1][key]) / probes
+            for keys, chans, block in wholes:
+                a, b = (np.concatenate([np.asarray(g[key]).reshape(-1, c).sum(axis=0) for key, c in zip(keys, chans)])
+                        for g in grads)
+                block += 0.5 * (np.outer(a, b) + np.outer(b, a)) / probes
             for group, grid, block in joint:
                 a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads)
                 block += 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / probes
@@ -250,7 +342,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
-    inflation = {}
+    inflation, correlation = {}, {}
     for group, grid, block in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
         prior = np.concatenate([np.full(fp.channels, 12.0 / (fp.mapping.hi - fp.mapping.lo) ** 2 *
@@ -261,10 +353,22 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             cells = factors[:, start:start + fp.channels].reshape(*grid, fp.channels)
             inflation[fp.key] = resize(cells, shapes[fp.key][:2]).reshape(shapes[fp.key])
             start += fp.channels
+    whole_inflation = {}
+    for keys, chans, block in wholes:
+        # Each parameter as one value: its prior is one value's (unlike a cell's, which moves n texels).
+        spans = {fp.key: fp.mapping.hi - fp.mapping.lo for fp in problem.fitted}
+        prior = np.concatenate([np.full(c, 12.0 / spans[key] ** 2) for key, c in zip(keys, chans)])
+        factors = inflation_from_blocks((block / noise)[None], prior)[0]
+        start = 0
+        for key, c in zip(keys, chans):
+            whole_inflation[key] = factors[start:start + c]
+            start += c
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
-        posterior = 1.0 / (jtj / noise + 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
+        rho = neighbour_correlation(tiles[fp.key], jtj) if fp.key in tiles else 0.0
+        correlation[fp.key] = rho
+        posterior = tile_marginal_variance(jtj / noise, rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
@@ -281,12 +385,16 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
             wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
-        constant[fp.key] = np.sqrt(np.minimum(1.0 / (jtj_c / noise + 12.0 / span ** 2) + np.maximum(step2_c, wander_c),
-                                              span ** 2 / 12.0))
+        # Coupled: as a whole, the parameter trades against its material's others (a grey metal for a dielectric
+        # whose colour absorbs the difference) as its texels do cell by cell.
+        coupled_c = whole_inflation.get(fp.key, 1.0)
+        constant[fp.key] = np.sqrt(np.minimum(coupled_c / (jtj_c / noise + 12.0 / span ** 2) +
+                                              np.maximum(step2_c, wander_c), span ** 2 / 12.0))
         information[fp.key] = np.sqrt(1.0 / (jtj_c / noise + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
-    return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0)
+    return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0,
+                       {key: value for key, value in correlation.items() if np.ndim(value)}, whole_inflation)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
@@ -355,4 +463,5 @@ def warning_for(fp, figures: dict) -> str | None:
 
 
 __all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA", "JOINT_GRID",
-           "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks"]
+           "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks", "NEIGHBOUR_POOL", "tile_sums",
+           "neighbour_correlation", "tile_marginal_variance", "material_groups"]

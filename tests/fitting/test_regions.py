@@ -51,6 +51,26 @@ def test_region_constants_are_the_weighted_least_squares_of_the_map():
     assert region_answer.shape == (32, 32, 1) and region_sigma.shape == (32, 32, 1)
 
 
+def test_a_region_is_at_least_as_uncertain_as_the_whole_parameter_over_its_share():
+    """With independent texels the whole parameter's variance over a region's share is the region's own least
+    squares (the floor changes nothing); where the material's other parameters absorb a common difference (the
+    whole's variance, coupled, is larger), each region's sigma grows to it."""
+    labels = np.zeros((16, 16), np.int64)
+    labels[:, 12:] = 1  # a quarter of the map
+    answer = np.full((8, 8, 1), 0.2)
+    answer[:, 6:] = 0.7
+    sigma = np.full_like(answer, 0.02)
+    alone = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0)
+    independent = 1.0 / (1.0 / 0.02 ** 2 * answer.size + 12.0)  # the whole's variance from independent texels
+    same = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0, whole_variance=[independent])
+    np.testing.assert_allclose(same.sigma, alone.sigma, rtol=0.02)
+    coupled = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0, whole_variance=[25 * independent])
+    shares = np.array([0.75, 0.25])
+    np.testing.assert_allclose(coupled.sigma[:, 0], np.sqrt(25 * independent / shares), rtol=0.02)
+    assert np.all(coupled.sigma[:, 0] > 4 * alone.sigma[:, 0])
+    np.testing.assert_allclose(coupled.values, alone.values)
+
+
 def test_sharing_gives_unresolved_texels_their_regions_value_and_keeps_resolved_ones():
     labels = np.zeros((8, 8), np.int64)
     labels[:, 4:] = 1

@@ -126,3 +126,82 @@ def test_a_parameter_that_trades_against_another_gets_a_warning_line():
     line = warning_for(fp, {"identifiable_fraction": 0.9, "coupling_inflation_median": COUPLING_WARNING + 1.9})
     assert line.startswith("metallic: trades against") and "5.9" in line
     assert "identifiable" in warning_for(fp, {"identifiable_fraction": 0.2, "coupling_inflation_median": 9.0})
+
+
+def test_a_tiles_marginal_variance_is_its_equicorrelated_blocks_inverse():
+    """The 2 x 2 tile's closed form against the inverse of its 4 x 4 block, ``h ((1 - rho) I + rho 11ᵀ) + p I``:
+    at rho = 0 a texel's own ``1 / (h + p)``; as rho -> 1, three quarters of ``1 / (h (1 - rho) + p)``."""
+    from fitting.uncertainty import tile_marginal_variance
+
+    for h, rho, p in ((1e4, 0.0, 12.0), (1e4, 0.5, 12.0), (3e2, 0.95, 12.0), (50.0, 0.999, 3.0)):
+        block = h * ((1.0 - rho) * np.eye(4) + rho * np.ones((4, 4))) + p * np.eye(4)
+        np.testing.assert_allclose(tile_marginal_variance(np.array(h), np.array(rho), p),
+                                   np.linalg.inv(block)[0, 0], rtol=1e-9)
+    assert tile_marginal_variance(np.array(1e4), np.array(0.0), 12.0) == pytest.approx(1.0 / (1e4 + 12.0))
+    # Texels pinned only through their sum: three quarters of the prior's variance once h (1 - rho) << p.
+    assert tile_marginal_variance(np.array(1e4), np.array(0.999), 12.0) > 0.7 * 0.75 / (10.0 + 12.0)
+    assert tile_marginal_variance(np.array(1e4), np.array(0.999), 12.0) > 300 / (1e4 + 12.0)
+
+
+def test_the_neighbour_correlation_reads_the_tiles_curvature_against_its_texels():
+    """A tile whose summed move has (1 + 3 rho) times its texels' own curvature reads rho, pooled over its
+    neighbours; a map of independent texels reads 0; an odd edge and a zero curvature stay finite."""
+    from fitting.uncertainty import neighbour_correlation, tile_sums
+
+    texel = np.full((6, 7, 1), 2.0)
+    for rho in (0.0, 0.3, 0.9):
+        tiles = (1.0 + 3.0 * rho) * tile_sums(texel)
+        got = neighbour_correlation(tiles, texel)
+        assert got.shape == texel.shape
+        np.testing.assert_allclose(got[:6, :6], rho, atol=1e-9)
+    # Half the map coupled, half not: pooling blends only the tiles beside the border.
+    tiles = tile_sums(texel)
+    tiles[:, :2] *= 1.0 + 3.0 * 0.8
+    got = neighbour_correlation(tiles, texel)
+    assert got[0, 0, 0] == pytest.approx(0.8) and got[0, 6, 0] == pytest.approx(0.0)
+    assert np.all(np.isfinite(neighbour_correlation(np.zeros((3, 4, 1)), np.zeros((6, 7, 1)))))
+    np.testing.assert_allclose(tile_sums(np.arange(6.0).reshape(2, 3, 1))[..., 0], [[0 + 1 + 3 + 4, 2 + 5]])
+
+
+def test_texels_finer_than_the_views_read_their_tiles_correlation_and_a_wide_sigma():
+    """A 64² map on a sphere a dozen pixels wide: a pixel's footprint spans several texels, so the views pin
+    more of a tile's sum than of its texels (rho well above 0, sigma most of the prior's). A 4² map seen at
+    48²: each texel covers many pixels, and its tiles' texels are pinned one by one (rho near 0)."""
+    from fitting.problem import Problem
+    from fitting.uncertainty import texel_uncertainty
+
+    rho, sigma = {}, {}
+    for n, res in ((64, 12), (4, 48)):
+        problem = Problem.build(make_config(sphere_scene(stripes(n)), ["roughness"], res=res, views=4, spp=4,
+                                            start_resolution=n, max_resolution=n))
+        fp = problem.fitted[0]
+        found = texel_uncertainty(problem, {fp.key: problem.start_value(fp)}, probes=4, spp=4, seed=1)
+        seen = np.isfinite(found.sigma[fp.key]) & (found.sigma[fp.key] < 0.28)
+        rho[n] = float(np.median(found.correlation[fp.key][seen]))
+        sigma[n] = float(np.median(found.sigma[fp.key][seen]))
+    # Measured (seeds fixed): rho 0.47 against 0.00, sigma 0.26 (of the prior's 0.29) against 0.11.
+    assert rho[64] > 0.3 and rho[4] < 0.1, rho
+    assert sigma[64] > 2 * sigma[4], sigma
+
+
+def test_a_constant_that_trades_against_its_materials_map_is_widened_by_their_whole_block():
+    """Metallic as one value, the base colour a map, on one material: they form one group, their block's factor
+    (>= 1; how large depends on how alike a greyer metal and a dielectric whose colour absorbs the difference
+    render: 1.09 here, at metallic 0.5 and roughness 0.4, where the highlight tells them apart) multiplies the
+    constant's variance from the information alone."""
+    from fit_fixtures import colour_sphere_scene
+    from fitting.problem import Problem
+    from fitting.uncertainty import material_groups, texel_uncertainty
+
+    scene = colour_sphere_scene()
+    scene["ball"]["bsdf"]["metallic"] = 0.3
+    problem = Problem.build(make_config(scene, ["base_color", "metallic"], res=16, views=4, spp=4,
+                                        start_resolution=8, max_resolution=8))
+    assert [[fp.name for fp in group] for group in material_groups(problem)] == [["base_color", "metallic"]]
+    answers = {fp.key: problem.start_value(fp) for fp in problem.fitted}
+    found = texel_uncertainty(problem, answers, probes=4, spp=4, seed=2)
+    metallic = next(fp for fp in problem.fitted if fp.name == "metallic")
+    factor = float(found.whole_inflation[metallic.key][0])
+    assert 1.0 <= factor <= 25.0 and set(found.whole_inflation) == {fp.key for fp in problem.fitted}, factor
+    assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(factor) * found.constant_information[
+        metallic.key][0], 1.0 / np.sqrt(12.0))
