@@ -86,7 +86,8 @@ def colour_start(problem, start: dict, spp: int, seed: int = 0, steps: int = STE
         if _FORWARD_REFUSED not in cause:
             raise
         problem.put_physical(start)
-        return {}, {"seconds": time.perf_counter() - t0, "params": [fp.name for fp in colour_params(problem)],
+        names = [fp.name for fp in problem.fitted if fp.key in keys]
+        return {}, {"seconds": time.perf_counter() - t0, "params": names,
                     "skipped": "the colour start was skipped: Dr.Jit refused its forward-mode render because another "
                                "scene in this process still holds gradient-tracking values (an earlier fit or loop "
                                "still referenced); the colour maps start from their ordinary start"}

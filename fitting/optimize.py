@@ -67,7 +67,8 @@ from .step import ViewLoss, render_loss, render_view_losses, step_views
 #: Map errors against a known truth go into the history every this many steps (they cost a host copy).
 METRICS_EVERY = 10
 #: Record the step's render and backward pass once and replay them (fitting/step.py; 1.70x a forward render
-#: against 2.85x traced at 128² / 8 spp, a colour map's 1.65x against 3.02x: docs/performance.md). On by default; ``PBRFIT_FREEZE=0`` traces every step instead.
+#: against 2.85x traced at 128² / 8 spp, a colour map's 1.65x against 3.02x: docs/performance.md). On by
+#: default; ``PBRFIT_FREEZE=0`` traces every step instead.
 #: (It was off for a while: a frozen metalness fit "diverged" at step 1705; the guard was fooled by which views
 #: were drawn, not by the replays, which match the traced step at every step: docs/performance.md.)
 FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"

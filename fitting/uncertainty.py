@@ -35,9 +35,11 @@ The same holds for each parameter moved as a whole (a constant's one value, a ma
 every texel of each of a material's parameters (maps and constants) form one ``D x D`` block, and its factor
 widens the constant's sigma (``Uncertainty.whole_inflation``). A region's constant is then at least as uncertain
 as the whole parameter's information, so coupled, over its share of it (``fitting.regions.fit_regions``,
-``Uncertainty.coupled_whole_variance``): without it, a
-region's least squares over its texels, as if each were independent evidence, read TwoSidedPlane's joint metallic
-constant to a sigma far below its 0.031 error (calibration 0.00, docs/fitting.md).
+``Uncertainty.coupled_whole_variance``): a region's least squares over its texels treat each as independent
+evidence, and a difference the other parameters absorb is common to all of them. Measured on the same answers
+with and without both (docs/fitting.md, "Two more terms in the uncertainty"): no figure of ``piecewise``,
+``two_sided_plane_joint`` or ``waterbottle_sky`` moved; TwoSidedPlane's joint metallic regions stay 0.06 off
+with a sigma of 0.02, a bias no local curvature sees.
 
 Between neighbouring texels of one map the curvature is not diagonal either: a pixel's lookup blends four
 texels, and where a texel is smaller than what the views resolve, the views pin the mean of a neighbourhood
@@ -129,21 +131,23 @@ def _grad_of(fp, leaf, shape) -> np.ndarray:
     return g.reshape(shape)
 
 
+def _by_material(fitted) -> list[list]:
+    """Fitted parameters grouped by material, groups of two or more."""
+    groups = {}
+    for fp in fitted:
+        groups.setdefault(material_of(fp.key), []).append(fp)
+    return [group for group in groups.values() if len(group) > 1]
+
+
 def coupled_maps(problem) -> list[list]:
     """The fitted maps grouped by material, groups of two or more (their texels trade against each other)."""
-    groups = {}
-    for fp in problem.fitted:
-        if fp.kind == "map":
-            groups.setdefault(material_of(fp.key), []).append(fp)
-    return [group for group in groups.values() if len(group) > 1]
+    return _by_material(fp for fp in problem.fitted if fp.kind == "map")
 
 
 def material_groups(problem) -> list[list]:
-    """The fitted parameters, maps and constants, grouped by material: groups of two or more."""
-    groups = {}
-    for fp in problem.fitted:
-        groups.setdefault(material_of(fp.key), []).append(fp)
-    return [group for group in groups.values() if len(group) > 1]
+    """The fitted parameters, maps and constants, grouped by material: groups of two or more (each moved as a
+    whole trades against the others)."""
+    return _by_material(problem.fitted)
 
 
 def joint_grid(shapes) -> tuple[int, int]:
@@ -354,9 +358,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             inflation[fp.key] = resize(cells, shapes[fp.key][:2]).reshape(shapes[fp.key])
             start += fp.channels
     whole_inflation = {}
+    spans = {fp.key: fp.mapping.hi - fp.mapping.lo for fp in problem.fitted}
     for keys, chans, block in wholes:
         # Each parameter as one value: its prior is one value's (unlike a cell's, which moves n texels).
-        spans = {fp.key: fp.mapping.hi - fp.mapping.lo for fp in problem.fitted}
         prior = np.concatenate([np.full(c, 12.0 / spans[key] ** 2) for key, c in zip(keys, chans)])
         factors = inflation_from_blocks((block / noise)[None], prior)[0]
         start = 0
@@ -366,8 +370,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
-        rho = neighbour_correlation(tiles[fp.key], jtj) if fp.key in tiles else 0.0
-        correlation[fp.key] = rho
+        rho = 0.0
+        if fp.key in tiles:
+            rho = correlation[fp.key] = neighbour_correlation(tiles[fp.key], jtj)
         posterior = tile_marginal_variance(jtj / noise, rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
@@ -393,8 +398,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         information[fp.key] = np.sqrt(1.0 / (jtj_c / noise + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
-    return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0,
-                       {key: value for key, value in correlation.items() if np.ndim(value)}, whole_inflation)
+    return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
+                       whole_inflation)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
