@@ -195,7 +195,8 @@ class FitRun:
                                                   found.constant_sigma,
                                                   refit_with={"loss_fn": self.loss_fn, "spp": max(16, 4 * self.settings.spp),
                                                               "seed": self.settings.seed,
-                                                              "lr": self.settings.constant_lr},
+                                                              "lr": self.settings.constant_lr,
+                                                              "frozen": FROZEN},
                                                   whole_variance=found.coupled_whole_variance())
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}

@@ -5,7 +5,9 @@ is still far from converged where each texel gets little gradient (measured: the
 the ``piecewise`` corpus case, 0 or 1 per region, read 0.07-0.10 and 0.80-0.86 off a 30-s map fit). With a
 handful of values, each gathering the gradient of many pixels, a short optimisation on the fitted views
 converges where the map did not. ``refit`` runs it for every map whose chosen model has few degrees of
-freedom, all together (their renders interact), the others held at their chosen answers.
+freedom, all together (their renders interact), the others held at their chosen answers. Its steps are the fit's
+own per-view body (``fitting.step.ViewLoss``), frozen like the fit's: only the latents' path into the scene
+differs.
 
 The region values are latents of the parameter's own mapping; the texture the renderer sees is gathered
 from them per texel (``dr.gather``: its adjoint adds each texel's gradient into its region). Adam from
@@ -24,7 +26,7 @@ import mitsuba as mi
 
 from .latents import ADAM_EPSILON, project_state
 from .regions import region_values
-from .step import step_seeds
+from .step import ViewLoss, step_seeds
 
 #: Steps of the refit: a few dozen passes over the views are enough for a few values (each step one view).
 STEPS = 64
@@ -49,9 +51,11 @@ def _layout(candidate):
     return values, index.astype(np.uint32), shape
 
 
-def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps: int = STEPS) -> dict:
+def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps: int = STEPS,
+          frozen: bool = True) -> dict:
     """{key: physical answer} refitted for every candidate in ``chosen`` {key: Candidate} of model "regions" or
-    "constant" on a map; the other keys keep their answers. Returns only the refitted keys."""
+    "constant" on a map; the other keys keep their answers. Returns only the refitted keys. ``frozen``: the
+    steps' render and backward pass recorded once and replayed (``fitting.step.ViewLoss``, as the fit's own)."""
     fitted = {fp.key: fp for fp in problem.fitted}
     targets = [k for k, c in chosen.items() if c.model in ("regions", "constant") and fitted[k].kind == "map"]
     if not targets or not problem.sensors:
@@ -64,33 +68,47 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
         adam[key] = mi.TensorXf(np.ascontiguousarray(fitted[key].mapping.inverse(values), np.float32))
     indices = {key: mi.UInt32(layouts[key][1]) for key in targets}
     widths = {key: layouts[key][2][1] for key in targets}
+
+    def textures(latents: dict) -> dict:
+        """The region values gathered into each texel (``dr.gather``: its adjoint adds a texel's gradient into
+        its region)."""
+        out = {}
+        for key, latent in latents.items():
+            physical = fitted[key].mapping.forward(latent)
+            texture = mi.TensorXf(dr.gather(mi.Float, physical.array, indices[key]), layouts[key][2])
+            out[key] = fitted[key].scene_value(texture)
+        return out
+
+    # Frozen, a step replays one recording (a traced step's Python tracing was most of a small refit's time:
+    # 64 steps, 2.7 s of a tiny fit's 3.6 s).
+    view_loss = ViewLoss(problem, loss_fn, spp, frozen=frozen, scene_values=textures)
+    weight = dr.opaque(mi.Float, 1.0)
     count = len(problem.sensors)
     averages = {key: None for key in targets}
-    for step in range(steps):
-        view = step % count
-        # Cosine decay to ``FINAL_RATE`` of the rate: one view per step is a noisy gradient, and a constant rate
-        # leaves the values wandering by about one step's size (measured: a refit at a constant rate ended
-        # above the map's loss on a two-region sphere).
-        rate = lr * (FINAL_RATE + (1 - FINAL_RATE) * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
-        adam.set_learning_rate({key: dr.opaque(mi.Float, rate) for key in targets})
-        leaves = {}
-        for key in targets:
-            fp, shape = fitted[key], layouts[key][2]
-            physical = fp.mapping.forward(adam[key])
-            texture = mi.TensorXf(dr.gather(mi.Float, physical.array, indices[key]), shape)
-            leaves[key] = fp.scene_value(texture)
-        problem.put(leaves, widths)
-        image = mi.render(problem.scene, problem.params, sensor=problem.sensors[view], spp=spp,
-                          seed=dr.opaque(mi.UInt32, step_seeds(seed + 7919, step, view)))
-        dr.backward(loss_fn(image, problem.target_tensors[view]))
-        adam.step()
-        for key in targets:
-            project_state(adam, key, fitted[key].mapping)
-        if step >= steps // 2:  # the answer is the mean of the second half's iterates
-            n = step - steps // 2 + 1
+    try:
+        for step in range(steps):
+            view = step % count
+            # Cosine decay to ``FINAL_RATE`` of the rate: one view per step is a noisy gradient, and a constant
+            # rate leaves the values wandering by about one step's size (measured: a refit at a constant rate
+            # ended above the map's loss on a two-region sphere).
+            rate = lr * (FINAL_RATE + (1 - FINAL_RATE) * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
+            adam.set_learning_rate({key: dr.opaque(mi.Float, rate) for key in targets})
+            latents = {key: adam[key] for key in targets}
+            _, grads = view_loss.function(problem.scene, latents, widths, problem.target_tensors[view],
+                                          problem.sensors[view],
+                                          dr.opaque(mi.UInt32, step_seeds(seed + 7919, step, view)), weight)
             for key in targets:
-                latent = np.asarray(dr.detach(adam[key]).numpy(), np.float64)
-                averages[key] = latent if averages[key] is None else averages[key] + (latent - averages[key]) / n
+                dr.set_grad(latents[key], grads[key])
+            adam.step()
+            for key in targets:
+                project_state(adam, key, fitted[key].mapping)
+            if step >= steps // 2:  # the answer is the mean of the second half's iterates
+                n = step - steps // 2 + 1
+                for key in targets:
+                    latent = np.asarray(dr.detach(adam[key]).numpy(), np.float64)
+                    averages[key] = latent if averages[key] is None else averages[key] + (latent - averages[key]) / n
+    finally:
+        view_loss.release()  # outside any frozen call (fitting/step.py)
     out = {}
     for key in targets:
         values, index, shape = layouts[key]

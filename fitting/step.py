@@ -59,8 +59,12 @@ class ViewLoss:
     loss and backward pass to the leaves (frozen: where nearly all the tracing is), and the chain from the
     leaves' gradients to the latents (traced)."""
 
-    def __init__(self, problem, loss_fn, spp: int, frozen: bool = True):
+    def __init__(self, problem, loss_fn, spp: int, frozen: bool = True, scene_values=None):
         self.problem, self.loss_fn, self.spp, self.frozen = problem, loss_fn, spp, frozen
+        # ``scene_values(latents) -> {key: scene value}``, attached to the latents: how a latent becomes what the
+        # scene takes (default: the parameter's mapping, then ``render_value``; the refit of region constants
+        # gathers its few values into a texture instead, ``fitting.refine``).
+        self.scene_values = scene_values or self._mapped
         self._recordings = {}
 
     def function(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
@@ -101,14 +105,17 @@ class ViewLoss:
         """How many times the frozen bodies were recorded (the rest of the calls replayed)."""
         return sum(f.n_recordings for f in self._recordings.values())
 
+    def _mapped(self, latents: dict) -> dict:
+        return {fp.key: fp.render_value(fp.mapping.forward(latents[fp.key]))
+                for fp in self.problem.fitted if fp.key in latents}
+
     def _leaves(self, latents: dict) -> tuple[dict, dict]:
         """Each latent's scene value (attached to the latent) and a detached, gradient-tracking copy of it."""
-        values, leaves = {}, {}
-        for fp in self.problem.fitted:
-            value = fp.render_value(fp.mapping.forward(latents[fp.key]))
+        values, leaves = self.scene_values(latents), {}
+        for key, value in values.items():
             leaf = dr.detach(value)
             dr.enable_grad(leaf)
-            values[fp.key], leaves[fp.key] = value, leaf
+            leaves[key] = leaf
         return values, leaves
 
     def _body(self, scene, leaves: dict, target, sensor, seed, weight):

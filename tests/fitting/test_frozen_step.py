@@ -43,6 +43,28 @@ runs["ladder_traced"] = one(False, 4, 8)
 # that edge: once every frozen colour map stayed at its start).
 runs["colour"] = one(True, 8, 8, "base_color")
 runs["colour_traced"] = one(False, 8, 8, "base_color")
+
+def refitted(frozen):
+    # The refit of a two-value roughness model (fitting.refine) on the stripes sphere, its steps frozen or
+    # traced: the fit's analysis runs it on every map whose chosen model has few values.
+    import numpy as np
+    from fitting.losses import l2
+    from fitting.problem import Problem
+    from fitting.select import Candidate
+    from fitting.refine import refit
+    from types import SimpleNamespace
+    from fitting.regions import Partition
+    problem = Problem.build(make_config(sphere_scene(stripes()), ["roughness"], iterations=1))
+    labels = np.zeros((8, 8), np.int64)
+    labels[:, 4:] = 1
+    answer = np.where(labels[..., None] == 0, 0.4, 0.6)  # (8, 8, 1): the fixture's map grid
+    candidate = Candidate("regions", answer, None, 2, "halves", SimpleNamespace(partition=Partition("halves", labels)))
+    key = problem.fitted[0].key
+    out = refit(problem, {{key: candidate}}, l2, spp=4, seed=3, lr=0.05, steps=24, frozen=frozen)
+    return {{"map": out[key].ravel().tolist()}}
+
+runs["refit"] = refitted(True)
+runs["refit_traced"] = refitted(False)
 print("RESULT" + json.dumps(runs))
 """
 
@@ -59,7 +81,7 @@ def run_script():
 def test_frozen_fits_run_twice_and_match_the_traced_fit():
     runs = run_script()
     for name, run in runs.items():
-        assert run["status"] == "completed", name
+        assert run.get("status", "completed") == "completed", name
     # Recorded at a level's start only (Dr.Jit records a level twice when its first replay's dry run needs
     # sizes it did not know): a new seed, view or learning rate every step replays the recording.
     at16 = runs["at16"]["recordings"]
@@ -69,10 +91,12 @@ def test_frozen_fits_run_twice_and_match_the_traced_fit():
     assert runs["at16_traced"]["recordings"][-1] == 0
     # Replays compute what tracing computes (up to float rounding in a different kernel split).
     pairs = (("at16", "at16_traced"), ("ladder", "ladder_traced"), ("ladder_again", "ladder_traced"),
-             ("colour", "colour_traced"))
+             ("colour", "colour_traced"), ("refit", "refit_traced"))
     for frozen, traced in pairs:
         np.testing.assert_allclose(runs[frozen]["map"], runs[traced]["map"], atol=2e-4,
                                    err_msg=f"{frozen} differs from {traced}")
+        if frozen == "refit":
+            continue
         np.testing.assert_allclose(runs[frozen]["loss"], runs[traced]["loss"], rtol=1e-3,
                                    err_msg=f"{frozen}'s losses differ from {traced}'s")
     # And the fit moved: a test of equal numbers must not pass on maps that never left their start (0.5, the
@@ -82,5 +106,9 @@ def test_frozen_fits_run_twice_and_match_the_traced_fit():
     # the traced fit's moved), and its steps replayed like the others.
     assert np.max(np.abs(np.asarray(runs["colour"]["map"]) - 0.5)) > 1e-3
     assert runs["colour"]["step"] == "frozen" and runs["ladder"]["step"] == "frozen"
+    # The refit moved its two values (from 0.4 and 0.6) and kept one value per region.
+    refit = np.asarray(runs["refit"]["map"]).reshape(8, 8)
+    assert np.ptp(refit[:, :4]) < 1e-6 and np.ptp(refit[:, 4:]) < 1e-6
+    assert abs(refit[0, 0] - 0.4) > 1e-3 or abs(refit[0, 7] - 0.6) > 1e-3
     colour = runs["colour"]["recordings"]
     assert colour[0] <= 2 and colour[-1] == colour[0], f"re-recorded during the colour fit: {colour}"
