@@ -1,6 +1,7 @@
 """The hand-written baseline: the loop a Mitsuba user writes from the tutorials (issue 5), for the benchmark.
 
-One 256² map per parameter (started at 0.5), MSE on raw radiance, ``mi.ad.Adam``
+One 256² map per parameter (started at 0.5, or at the config's ``fit.init`` where it names one, as pbrfit
+starts there), MSE on raw radiance, ``mi.ad.Adam``
 at a fixed rate, a clamp into [0, 1] after each step, one view per step (the
 views in turn), 8 spp, ``seed = step`` (Mitsuba derives the backward seed).
 It shares pbrfit's scene, cameras, targets and metric (map RMSE over the seen
@@ -17,6 +18,7 @@ import mitsuba as mi
 import drjit as dr
 
 from .problem import Problem
+from .resample import resize
 
 
 def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05, spp: int = 8,
@@ -25,9 +27,17 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
     problem = Problem.build(config)
     params = problem.params
     opt = mi.ad.Adam(lr=lr)
+    init = config.fit.init
     for fp in problem.fitted:
         shape = (resolution, resolution, fp.channels) if fp.kind == "map" else None
-        opt[fp.key] = mi.TensorXf(np.full(shape, 0.5, np.float32)) if shape else type(params[fp.key])(0.5)
+        given = fp.name in init or fp.key in init
+        if shape:
+            start = resize(problem.start_value(fp), shape[:2]) if given else np.full(shape, 0.5)
+            opt[fp.key] = mi.TensorXf(np.ascontiguousarray(np.clip(start, 0.0, 1.0), np.float32).reshape(shape))
+        else:
+            value = np.asarray(problem.start_value(fp), np.float64).ravel() if given else np.full(fp.channels, 0.5)
+            opt[fp.key] = type(params[fp.key])(*[float(v) for v in value[: max(1, fp.channels)]]) \
+                if fp.channels > 1 else type(params[fp.key])(float(value[0]))
     # The one concession: a bump height's `scale` follows the map's resolution (as pbrfit does), or a
     # 256² map could not even express the target's slopes and the comparison would measure a convention.
     for fp in problem.fitted:
@@ -74,7 +84,7 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
     maps = {fp.name: np.asarray(opt[fp.key].numpy()) for fp in problem.fitted}
     resolved = errors(resolved=True)
     # The answer goes back into the scene without gradients: a scene still holding gradient-tracking maps makes
-    # any later forward-mode render in this process fail (fitting/colour_start.py, ``_FORWARD_REFUSED``).
+    # any later forward-mode render in this process fail (``fitting.forward``: Dr.Jit refuses it).
     for fp in problem.fitted:
         params[fp.key] = dr.detach(opt[fp.key])
     params.update()

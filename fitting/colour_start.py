@@ -33,6 +33,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from .forward import ForwardModeRefused, tangent_image
+
 #: Majorise-minimise steps (one backward pass per fitted view each, after the one-off ``D``).
 STEPS = 2
 #: Samples per pixel of its renders, at least (a noisy ``D`` or gradient would scatter the start).
@@ -58,14 +60,8 @@ def _adjoint_of(problem, values, keys, sensor, spp, seed, adjoint) -> dict:
 def _tangent_of(problem, values, keys, sensor, spp, seed) -> np.ndarray:
     """``J 1``: the image's derivative when every texel of the parameters ``keys`` grows by one (forward mode)."""
     leaves = problem.put_physical(values, track=keys)
-    for leaf in leaves.values():
-        dr.set_grad(leaf, dr.full(mi.TensorXf, 1.0, leaf.shape))
-        dr.enqueue(dr.ADMode.Forward, leaf)
-    # The scene's own derived variables (a colour bitmap keeps a copy) take their tangents before the render.
-    dr.traverse(dr.ADMode.Forward, dr.ADFlag.ClearEdges)
-    image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
-    dr.forward_to(image)
-    return np.asarray(dr.grad(image).numpy(), np.float64)
+    return tangent_image(problem, [(leaf, dr.full(mi.TensorXf, 1.0, leaf.shape)) for leaf in leaves.values()],
+                         sensor, spp, seed)
 
 
 def colour_start(problem, start: dict, spp: int, seed: int = 0, steps: int = STEPS) -> tuple[dict, dict]:
@@ -73,40 +69,28 @@ def colour_start(problem, start: dict, spp: int, seed: int = 0, steps: int = STE
     ``start`` {key: physical array} of every fitted parameter; ({}, {}) when there is nothing to do. ``loss``:
     the fitted views' mean half squared residual before each step, at ``spp`` (render noise included).
 
-    Where Dr.Jit refuses the forward-mode render (see ``_FORWARD_REFUSED``), the start is skipped: ({}, a record
-    with ``"skipped"``, the reason), the scene back at ``start``, and the fit goes on from its ordinary start."""
+    Where Dr.Jit refuses the forward-mode render (``fitting.forward.ForwardModeRefused``), the start is skipped:
+    ({}, a record with ``"skipped"``, the reason), the scene back at ``start``, and the fit goes on from its
+    ordinary start."""
     keys = [fp.key for fp in colour_params(problem)]
     if not keys or not problem.sensors:
         return {}, {}
     t0 = time.perf_counter()
     try:
         return _colour_start(problem, keys, start, spp, seed, steps, t0)
-    except RuntimeError as error:
-        cause = " ".join(str(error.__cause__ or error).split())
-        if _FORWARD_REFUSED not in cause:
-            raise
+    except ForwardModeRefused as refused:
         problem.put_physical(start)
         names = [fp.name for fp in problem.fitted if fp.key in keys]
         return {}, {"seconds": time.perf_counter() - t0, "params": names,
-                    "skipped": "the colour start was skipped: Dr.Jit refused its forward-mode render because another "
-                               "scene in this process still holds gradient-tracking values (an earlier fit or loop "
-                               "still referenced); the colour maps start from their ordinary start"}
-
-
-#: Dr.Jit 1.5's refusal of a forward-mode render (prb's ``dr.forward_to`` inside its loop) while any other live
-#: variable has an untraversed derivative edge: a bitmap's ``parameters_changed`` makes one from a
-#: gradient-tracking value put into it, and it lives as long as that scene. Reproduced with Mitsuba's own
-#: plugins only (scene A: a gradient-tracking roughness put into its bitmap; scene B, built after: the
-#: forward-mode render fails; traversing A's value forward first, or freeing A, lets it run). pbrfit's fits and
-#: the tutorial loop put their answers back without gradients when they end, so that only a scene still held
-#: with such values can cause it.
-_FORWARD_REFUSED = "lies outside of the current dr.isolate_grad() scope"
+                    "skipped": f"the colour start was skipped: {refused}; the colour maps start from their "
+                               "ordinary start"}
 
 
 def _colour_start(problem, keys, start, spp, seed, steps, t0):
     # An earlier fit's scene, garbage but not yet collected, made these renders fail ("dr.while_loop():
     # encountered an exception", every joint case of a corpus run that followed another fit in its process:
-    # ``_FORWARD_REFUSED``, the tutorial loop's scene still held its gradient-tracking maps); collected first.
+    # ``fitting.forward``'s refusal, the tutorial loop's scene still held its gradient-tracking maps); collected
+    # first.
     gc.collect()
     spp = max(MIN_SPP, int(spp))
     base = (int(seed) * 1_000_003) % (2 ** 30)  # the fit's seed moves every render's

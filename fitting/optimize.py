@@ -128,6 +128,7 @@ class FitRun:
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
         self.analysis_error = None
+        self.analysis_notes = []
         #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
         self.compile_seconds = 0.0
         #: What ``fitting.colour_start`` did before the first step (None: nothing, or a resumed fit).
@@ -203,6 +204,7 @@ class FitRun:
         self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
+        self.analysis_notes = list(found.notes or [])
         self.analysis_seconds = time.perf_counter() - t0
 
     def step(self):
@@ -330,7 +332,7 @@ class FitRun:
     # -------------------------------------------------------------- the report
     def report(self, status: str, message: str, final: bool, held_psnr: dict, config_print: dict) -> dict:
         state, answers = self.state, self.answers()
-        warnings = [self.analysis_error] if self.analysis_error else []
+        warnings = ([self.analysis_error] if self.analysis_error else []) + list(self.analysis_notes)
         if self.colour_start and self.colour_start.get("skipped"):
             warnings.append(self.colour_start["skipped"])
         errors = self.problem.map_errors(answers)

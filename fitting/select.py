@@ -20,7 +20,9 @@ ones charged for each degree of freedom, the held-out ones as they are: ``HeldOu
 common random numbers so that the difference between two candidates is not render noise. Starting from
 every parameter as a map, each parameter's candidates are tried in turn, the others held at their current
 choice, and a candidate replaces the current choice when its loss is not larger (a simpler candidate wins
-a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). A
+a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). Candidates
+within ``TOLD_APART`` standard errors of the chosen one are ones the views do not tell apart from it: how far
+their answers are from the chosen one goes into its sigma (``widen_for_ambiguity``), and the report names them. A
 parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
 its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
 standard errors and ``OVERRULE_MARGIN`` of the loss. The report gives, per parameter, the model chosen, the regions it uses, and
@@ -45,6 +47,9 @@ TILE = 8
 NO_EVIDENCE = 0.7
 #: The views overrule ``NO_EVIDENCE`` when the start's loss is above the fit's by this share and two standard errors.
 OVERRULE_MARGIN = 0.05
+#: Candidates whose loss is within this many standard errors of the chosen one's are *not told apart* by the views:
+#: their answers' differences from the chosen answer go into its sigma (see ``widen_for_ambiguity``).
+TOLD_APART = 1.0
 
 
 def information_weighted_constant(answer: np.ndarray, sigma: np.ndarray, channels: int) -> np.ndarray:
@@ -219,6 +224,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
 
     best = judge.residuals(current(chosen))
     best_loss = judge.loss(best, dof(chosen))
+    comparisons = []  # every judged difference, for ``widen_for_ambiguity``
     evidence = {fp.name: {chosen[fp.key].label: best_loss} for fp in problem.fitted}
     standard_errors = {fp.name: {} for fp in problem.fitted}
     overruled = set()
@@ -228,7 +234,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             squared = judge.residuals(current(trial))
             loss = judge.loss(squared, dof(trial))
             evidence[fp.name][candidate.label] = loss
-            standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            error = standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            comparisons.append(Comparison(fp.key, candidate, loss, chosen[fp.key], best_loss, error, candidate.label))
             # Later candidates are simpler: an equal loss goes to them.
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
@@ -249,6 +256,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                 best = judge.residuals(current(chosen))
                 best_loss = judge.loss(best, dof(chosen))
     refitted = set()
+    refits = {}
     if refit_with is not None:
         # Each map's best model of few degrees of freedom (by the evidence above), refitted on the views, all
         # together; then each parameter in turn takes its refitted model where the judge finds it no worse.
@@ -258,7 +266,6 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if few:
                 proposal[fp.key] = min(few, key=lambda c: (evidence[fp.name][c.label], -ORDER.index(c.model)))
         found = refit(problem, proposal, **refit_with) if proposal else {}
-        refits = {}
         for fp in problem.fitted:
             if fp.key not in found:
                 continue
@@ -282,13 +289,22 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             squared = judge.residuals(current(trial))
             loss = judge.loss(squared, dof(trial))
             suffix = "" if len(keys) == 1 else " (with " + ", ".join(names[k] for k in keys) + ")"
+            error = judge.standard_error(squared, best)
             for key in keys:
                 evidence[names[key]][refits[key].label + suffix] = loss
-                standard_errors[names[key]][refits[key].label + suffix] = judge.standard_error(squared, best)
+                standard_errors[names[key]][refits[key].label + suffix] = error
+                comparisons.append(Comparison(key, refits[key], loss, chosen[key], best_loss, error,
+                                              refits[key].label + suffix))
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
                 refitted.update(keys)
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
+    ambiguous = {}
+    for fp in problem.fitted:
+        widened = widen_for_ambiguity(chosen[fp.key], [c for c in comparisons if c.key == fp.key],
+                                      (fp.mapping.hi - fp.mapping.lo) ** 2 / 12.0)
+        if widened is not None:
+            chosen[fp.key], ambiguous[fp.key] = widened
     report = {}
     for fp in problem.fitted:
         pick = chosen[fp.key]
@@ -305,6 +321,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                              "to the start by more than two standard errors: kept")
         if fp.name in flipped:
             entry["flips"] = flipped[fp.name].as_dict()
+        if fp.key in ambiguous:
+            entry["not_told_apart"] = ambiguous[fp.key]
         report[fp.name] = entry
     for fp in problem.fitted:
         filled = fill_unseen(fp, chosen[fp.key], options[fp.key])
@@ -312,6 +330,60 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             chosen[fp.key], report[fp.name]["unseen_from"] = filled
     sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
     return current(chosen), report, sigmas
+
+
+@dataclass
+class Comparison:
+    """One judged difference: ``candidate`` (its ``loss``) against the parameter's choice then (``incumbent``, in a
+    configuration whose loss was ``incumbent_loss``), with the standard error of their difference."""
+
+    key: str
+    candidate: Candidate
+    loss: float
+    incumbent: Candidate
+    incumbent_loss: float
+    error: float
+    label: str
+
+
+def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf):
+    """(the pick with a wider sigma, [labels]) where the views did not tell another candidate apart from it, else
+    None. Not told apart: a candidate judged against the pick whose loss was within ``TOLD_APART`` standard errors
+    of the pick's, or one the pick displaced by less than that. Each texel's variance becomes at least its own
+    plus the squared difference to each such candidate's answer: which of them is right the views do not say,
+    so the answer may be as far off as they are from each other (Bayesian model averaging's between-model
+    spread, here its largest term). Capped at the prior's variance (the range's spread), as every sigma is.
+    Measured: WaterBottle under the sky at 120 s chose a roughness map over refitted base-colour regions by 0.17
+    standard errors, the map 0.061 off the truth, the regions 0.041; the stripes of
+    ``tests/fitting/test_uncertainty.py`` chose a map over a refitted constant by 0.19 standard errors, where the
+    map is the better answer: the same evidence and opposite answers, so no rule of choice serves both, and the
+    sigma must carry it."""
+    if pick.sigma is None:
+        return None
+    answer = np.asarray(pick.answer, np.float64)
+    variance = np.asarray(pick.sigma, np.float64) ** 2
+    widened, labels = variance.copy(), []
+    for c in comparisons:
+        if c.incumbent is pick and c.candidate is not pick:  # a challenger the pick kept out
+            other, margin, label = c.candidate, c.loss - c.incumbent_loss, c.label
+        elif c.candidate is pick and c.incumbent is not pick:  # the choice the pick displaced
+            other, margin, label = c.incumbent, c.incumbent_loss - c.loss, c.incumbent.label
+        else:
+            continue
+        if margin > TOLD_APART * c.error or np.shape(other.answer)[-1:] != answer.shape[-1:]:
+            continue
+        # On the pick's grid (a region model lives on its partition's, often finer than a map's last level).
+        theirs = np.asarray(other.answer, np.float64)
+        if theirs.shape != answer.shape:
+            theirs = resize(theirs, answer.shape[:2]).reshape(answer.shape)
+        difference = theirs - answer
+        if not np.any(np.abs(difference) > 1e-9) or label in labels:
+            continue
+        widened = np.maximum(widened, variance + difference ** 2)
+        labels.append(label)
+    if not labels:
+        return None
+    return replace(pick, sigma=np.sqrt(np.minimum(widened, max(prior_variance, variance.max())))), labels
 
 
 def fill_unseen(fp, pick: Candidate, options: list):
@@ -329,5 +401,5 @@ def fill_unseen(fp, pick: Candidate, options: list):
     return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
-__all__ = ["select_models", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate",
+__all__ = ["select_models", "widen_for_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate",
            "candidates_for", "ORDER"]

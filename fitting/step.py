@@ -66,8 +66,17 @@ class ViewLoss:
         # gathers its few values into a texture instead, ``fitting.refine``).
         self.scene_values = scene_values or self._mapped
         self._recordings = {}
+        self._primed = False
 
     def function(self, scene, latents: dict, widths: dict, target, sensor, seed, weight):
+        if self.frozen and not self._primed:
+            # One plain render before the first recording. A scene whose glTF mesh emits through a texture could
+            # not be recorded before it had been rendered once ("the frozen function included a virtual function
+            # call ... no such object instance was found in the function's inputs", Dr.Jit 1.5.0): a fresh fit
+            # renders its synthetic targets first, but a resumed fit reads them from its folder, and failed at its
+            # first step (WaterBottle's --resume; tests/fitting/test_checkpoint.py).
+            mi.render(scene, sensor=sensor, spp=1, seed=0)
+            self._primed = True
         values, leaves = self._leaves(latents)
         # Outside the recording: a texture's ``parameters_changed`` inside it crashed a fit (a map fitted at
         # its texture's own resolution, Dr.Jit 1.5.0, docs/performance.md).

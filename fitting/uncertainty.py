@@ -39,7 +39,10 @@ as the whole parameter's information, so coupled, over its share of it (``fittin
 evidence, and a difference the other parameters absorb is common to all of them. Measured on the same answers
 with and without both (docs/fitting.md, "Two more terms in the uncertainty"): no figure of ``piecewise``,
 ``two_sided_plane_joint`` or ``waterbottle_sky`` moved; TwoSidedPlane's joint metallic regions stay 0.06 off
-with a sigma of 0.02, a bias no local curvature sees.
+with a sigma of 0.02, a bias no local curvature sees. A parameter's own curvature as a whole comes from exact
+forward-mode directions (``fitting.forward``); where Dr.Jit refuses those renders (another live scene holds
+gradient-tracking values), it comes from the random probes instead, with a line in ``Uncertainty.notes`` (and
+so in the report's warnings) saying so.
 
 Between neighbouring texels of one map the curvature is not diagonal either: a pixel's lookup blends four
 texels, and where a texel is smaller than what the views resolve, the views pin the mean of a neighbourhood
@@ -62,6 +65,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from .forward import ForwardModeRefused, tangent_image
 from .params import material_of
 from .resample import resize
 
@@ -98,6 +102,7 @@ class Uncertainty:
     seconds: float
     correlation: dict = None  # key -> array like the answer: rho, each texel's correlation with its 2 x 2 tile
     whole_inflation: dict = None  # key -> (C,): the factor on the variance of the parameter moved as a whole
+    notes: list = None  # lines for the report's warnings: what the analysis could not do as designed, and why
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -230,7 +235,8 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
     """Forward-mode derivatives of one view for each parameter moved as a whole, channel by channel: the tangent
     images of two independent renders give ``sum_p J_p²`` (their product) and, with two independent residuals,
     two estimates of the gradient ``sum_p r_p J_p`` (exact directions, no random probes: measured, the probes
-    left a scalar's curvature negative in 2 of 6 seeds, which read as "no evidence")."""
+    left a scalar's curvature negative in 2 of 6 seeds, which read as "no evidence"). Raises
+    ``fitting.forward.ForwardModeRefused`` where Dr.Jit refuses such a render."""
     for fp in problem.fitted:
         leaf = leaves[fp.key]
         for c in range(fp.channels):
@@ -244,25 +250,23 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
                     tangent = mi.Color3f(*[1.0 if i == c else 0.0 for i in range(3)])
                 else:
                     tangent = mi.Float(1.0)
-                s = 70_000 + 37 * view + 5 * c + 2 * half
-                # A fresh leaf in the scene, its tangent pushed into the scene's own variables (a texture keeps
-                # derived copies) *before* the render, as Mitsuba's forward mode needs.
+                # A fresh leaf in the scene; only this parameter tracks derivatives: the others go in detached,
+                # or forward mode would walk their edges into the scene too.
                 fresh = type(leaf)(dr.detach(leaf))
                 dr.enable_grad(fresh)
-                # Only this parameter tracks derivatives: the others go in detached, or forward mode would
-                # walk their edges into the scene too.
                 others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
                 problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
-                dr.set_grad(fresh, tangent)
-                dr.enqueue(dr.ADMode.Forward, fresh)
-                dr.traverse(dr.ADMode.Forward, dr.ADFlag.ClearEdges)
-                image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s, seed_grad=s + 1)
-                dr.forward_to(image)
-                tangents.append(np.asarray(dr.grad(image).numpy(), np.float64))
+                s = 70_000 + 37 * view + 5 * c + 2 * half
+                tangents.append(tangent_image(problem, [(fresh, tangent)], sensor, spp, s))
             problem.put(leaves, _widths(problem, leaves))
             curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
             for half in range(2):
                 gradient_c[fp.key][half, c] += float(np.sum(residuals[half] * tangents[half]))
+
+
+def _whole_sums(gradient: np.ndarray, channels: int) -> np.ndarray:
+    """(C,): a parameter's gradient summed over its texels (the derivative of moving it as a whole)."""
+    return np.asarray(gradient, np.float64).reshape(-1, channels).sum(axis=0)
 
 
 def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
@@ -300,6 +304,10 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Each map's 2 x 2 tiles moved together: the product of two independent estimates of their summed gradient.
     tiles = {fp.key: np.zeros(tile_sums(np.zeros(shapes[fp.key])).shape) for fp in problem.fitted
              if fp.kind == "map" and min(shapes[fp.key][:2]) >= 2}
+    # Each parameter moved as a whole from the random probes: used only where Dr.Jit refuses the exact
+    # forward-mode directions (``fitting.forward``), with the reason in ``Uncertainty.notes``.
+    probed_c = {key: np.zeros(channels[key]) for key in shapes}
+    refused = None
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
         renders = []
@@ -319,7 +327,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # The evaluation's own render noise is in those residuals but not in the targets' relation to the
         # answer: take it out (half the mean squared difference of two independent renders).
         render_noise += 0.5 * float(np.sum((renders[0] - renders[1]) ** 2)) * GRADIENT_ESTIMATES
-        _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c)
+        if refused is None:
+            try:
+                _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c)
+            except ForwardModeRefused as error:
+                refused = str(error)
+                problem.put(leaves, _widths(problem, leaves))
         for k in range(probes):
             z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
             grads = []
@@ -335,6 +348,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                 curvature[key] += grads[0][key] * grads[1][key] / probes
             for key in tiles:
                 tiles[key] += tile_sums(grads[0][key]) * tile_sums(grads[1][key]) / probes
+            for fp in problem.fitted:  # the probes' estimate of the same, should forward mode be refused
+                probed_c[fp.key] += (_whole_sums(grads[0][fp.key], fp.channels) *
+                                     _whole_sums(grads[1][fp.key], fp.channels) / probes)
             for keys, chans, block in wholes:
                 a, b = (np.concatenate([np.asarray(g[key]).reshape(-1, c).sum(axis=0) for key, c in zip(keys, chans)])
                         for g in grads)
@@ -342,6 +358,13 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             for group, grid, block in joint:
                 a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads)
                 block += 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / probes
+    notes = []
+    if refused is not None:
+        curvature_c = probed_c
+        gradient_c = {fp.key: np.stack([_whole_sums(gradient[h][fp.key], fp.channels) for h in range(2)])
+                      for fp in problem.fitted}
+        notes.append(f"{refused}: each parameter's sigma as a whole comes from random probes instead of exact "
+                     "directions (noisier)")
     total = residual / max(count, 1)
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
@@ -399,7 +422,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation)
+                       whole_inflation, notes)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:

@@ -31,6 +31,43 @@ def test_the_checkpoint_is_one_file_and_resumes_to_the_uninterrupted_answer(tmp_
     assert np.max(np.abs(resumed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
 
 
+def _emissive_quad(folder):
+    """A glTF quad whose roughness is a texture and which emits through a texture (as WaterBottle does)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "scenes"))
+    from gltf_fixtures import png_bytes, quad, write_gltf
+
+    doc, blob = quad()
+    doc["meshes"][0]["primitives"][0]["material"] = 0
+    orm = np.zeros((8, 8, 3), np.uint8)
+    orm[..., 0], orm[..., 1] = 255, np.where(np.arange(8)[None, :] < 4, 60, 200)
+    glow = np.full((8, 8, 3), 20, np.uint8)
+    doc["images"] = [{"uri": "orm.png"}, {"uri": "glow.png"}]
+    doc["textures"] = [{"source": 0}, {"source": 1}]
+    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.6, 0.4, 1.0],
+                                                  "metallicRoughnessTexture": {"index": 0}},
+                         "emissiveFactor": [1.0, 1.0, 1.0], "emissiveTexture": {"index": 1}}]
+    folder.mkdir(parents=True, exist_ok=True)
+    return write_gltf(folder, doc, blob, files={"orm.png": png_bytes(orm), "glow.png": png_bytes(glow)})
+
+
+def test_a_gltf_model_that_emits_through_a_texture_resumes_to_the_uninterrupted_answer(tmp_path):
+    """Its frozen step could not be recorded before the scene had been rendered once, and a resumed fit renders
+    nothing before its first step (it reads its targets from the folder): ``--resume`` failed there."""
+    from fitting import config_from_dict
+
+    model = _emissive_quad(tmp_path / "model")
+    table = {"scene": {"gltf": str(model), "environment": "sky", "max_depth": 2},
+             "target": {"views": 2, "held_out": 1, "resolution": 16, "spp": 8, "elevation": [20, 50]},
+             "fit": {"params": ["roughness"], "iterations": 6, "spp": 1, "progress": False, "checkpoint_every": 2,
+                     "start_resolution": 4, "max_resolution": 8}}
+    whole = fit(config_from_dict(table), tmp_path / "whole")
+    out = tmp_path / "out"
+    assert fit(config_from_dict(table), out, stop_after=3).status == "interrupted"
+    resumed = fit(config_from_dict(table), out, resume=True)
+    assert resumed.status == "completed" and resumed.report["step"] == "frozen"
+    assert np.max(np.abs(resumed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
+
+
 def test_a_torn_or_mismatched_checkpoint_is_refused_in_one_line(tmp_path):
     out = _interrupted(tmp_path, steps=5)  # past the 4 -> 8 ladder switch (at half of 8 steps)
     folder = out / "checkpoint"

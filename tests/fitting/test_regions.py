@@ -148,3 +148,32 @@ def test_texels_no_view_sees_take_their_regions_value_in_a_chosen_map():
     np.testing.assert_allclose(pick.answer[:, 6:], 0.7, atol=0.01)
     np.testing.assert_array_equal(pick.answer[:, :6], answer[:, :6])  # seen texels keep the map's values
     assert fill_unseen(SimpleNamespace(coverage=coverage), options[1], options) is None, "only a chosen map"
+
+
+def test_candidates_the_views_do_not_tell_apart_widen_the_chosen_answers_sigma():
+    """A map kept over regions by less than one standard error of their difference: each texel's sigma grows to
+    cover the regions' answer (the views do not say which is right); a candidate several standard errors worse
+    leaves it alone; and a pick that displaced another by less than a standard error is widened by that one."""
+    from fitting.select import Candidate, Comparison, widen_for_ambiguity
+
+    answer = halves(0.3, 0.5, 8)
+    pick = Candidate("map", answer, np.full(answer.shape, 0.01), answer.size)
+    regions = Candidate("regions", halves(0.3, 0.7, 8), np.full(answer.shape, 0.02), 2, "base colour (2)")
+    constant = Candidate("constant", np.full(answer.shape, 0.4), np.full(answer.shape, 0.02), 1)
+    close = Comparison("k", regions, 1.001, pick, 1.000, 0.002, regions.label)
+    far = Comparison("k", constant, 1.100, pick, 1.000, 0.01, constant.label)
+    widened, labels = widen_for_ambiguity(pick, [close, far], prior_variance=1 / 12)
+    assert labels == ["regions: base colour (2)"]
+    sigma = widened.sigma[..., 0]
+    np.testing.assert_allclose(sigma[:, :4], 0.01)  # where the two agree, the map's own sigma
+    np.testing.assert_allclose(sigma[:, 4:], np.sqrt(0.01 ** 2 + 0.2 ** 2))  # where they differ, by their difference
+    assert np.array_equal(widened.answer, pick.answer), "the answer stays the chosen one"
+    assert widen_for_ambiguity(pick, [far]) is None
+    # The regions displaced the map by a hair: the regions' sigma covers the map's answer.
+    displaced = Comparison("k", regions, 0.9995, pick, 1.000, 0.002, regions.label)
+    widened, labels = widen_for_ambiguity(regions, [displaced])
+    assert labels == ["map"] and np.allclose(widened.sigma[:, 4:, 0], np.sqrt(0.02 ** 2 + 0.2 ** 2))
+    # A region model on a finer grid than the map (its partition's): compared on the map's grid.
+    fine = Candidate("regions", halves(0.3, 0.7, 16), np.full((16, 16, 1), 0.02), 2, "base colour (2)")
+    widened, _ = widen_for_ambiguity(pick, [Comparison("k", fine, 1.001, pick, 1.000, 0.002, fine.label)])
+    np.testing.assert_allclose(widened.sigma[:, 4:, 0], np.sqrt(0.01 ** 2 + 0.2 ** 2))

@@ -1,0 +1,77 @@
+"""The analysis of finished corpus fits, run again on the very same estimates: what a change to the uncertainty
+or the model selection does, with the fits themselves held fixed.
+
+For each case folder that ``benchmarks/corpus.py --out DIR`` left, the folder is copied and the fit resumed
+from its final checkpoint (a finished fit resumes straight into its analysis: ``fitting.fit(..., resume=True)``),
+so the uncertainty, every candidate's renders, the refit and the flips run again, at their fixed seeds, on the
+estimates of the original run. It prints, per parameter, the original report's figures beside the new ones and
+writes both to a JSON record.
+
+    python benchmarks/corpus_reanalyse.py --fits /tmp/c120/out --cases waterbottle_sky --seconds 120 \\
+        --results /tmp/reanalysed
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import materials  # noqa: E402,F401  (first: libLLVM and the variant)
+
+FIGURES = ("model", "regions", "rmse_seen", "rmse_identifiable", "identifiable_fraction", "calibration")
+
+
+def figures(report: dict) -> dict:
+    return {name: {k: entry.get(k) for k in FIGURES} for name, entry in report["params"].items()}
+
+
+def reanalyse(name: str, fits: Path, work: Path, seconds: float, steps: int | None) -> dict:
+    from corpus import case_table
+    from fitting import config_from_dict, fit
+    from fitting.corpus import case
+
+    source = fits / name
+    before = json.loads((source / "report.json").read_text())
+    target = work / name
+    if target.exists():
+        shutil.rmtree(target)
+    shutil.copytree(source, target)
+    t0 = time.perf_counter()
+    result = fit(config_from_dict(case_table(case(name), seconds, steps)), target, resume=True)
+    return {"before": figures(before), "after": figures(result.report), "iterations": result.report["iterations"],
+            "analysis_seconds": result.report.get("analysis_seconds"), "wall_seconds": time.perf_counter() - t0}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--fits", type=Path, required=True, help="the --out folder of a corpus run")
+    parser.add_argument("--cases", required=True, help="comma-separated case names")
+    parser.add_argument("--seconds", type=float, default=120, help="the budget the fits ran with")
+    parser.add_argument("--steps", type=int, default=None, help="the step count they ran with, if any")
+    parser.add_argument("--results", type=Path, default=Path("reanalysed"))
+    args = parser.parse_args(argv)
+    args.results.mkdir(parents=True, exist_ok=True)
+    record = {"benchmark": "corpus_reanalyse", "command": " ".join(sys.argv), "machine": platform.processor() or
+              platform.machine(), "cases": {}}
+    for name in args.cases.split(","):
+        done = record["cases"][name] = reanalyse(name, args.fits, args.results / "out", args.seconds, args.steps)
+        print(f"\n== {name} ({done['iterations']} steps; analysis {done['analysis_seconds']:.0f} s)")
+        for pname, after in done["after"].items():
+            before = done["before"].get(pname, {})
+            cells = "  ".join(f"{k}: {before.get(k)!s:.6} -> {after.get(k)!s:.6}" for k in FIGURES)
+            print(f"  {pname}: {cells}")
+    (args.results / "reanalysed.json").write_text(json.dumps(record, indent=2))
+    print(f"\nwrote {args.results / 'reanalysed.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
