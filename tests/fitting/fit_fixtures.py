@@ -48,3 +48,13 @@ def map_config(iterations=8, **options):
     """A roughness map on a 4-8 ladder: small, but it changes level, so checkpoints hold two shapes."""
     return make_config(sphere_scene(stripes()), ["roughness"], iterations=iterations, start_resolution=4,
                        max_resolution=8, **options)
+
+
+def colour_problem():
+    """(the built problem of a base-colour map on ``colour_sphere_scene`` at 16², each fitted key's start)."""
+    from fitting.problem import Problem
+
+    config = make_config(colour_sphere_scene(), ["base_color"], res=16, views=2, start_resolution=8,
+                         max_resolution=8)
+    problem = Problem.build(config)
+    return problem, {fp.key: problem.start_value(fp) for fp in problem.fitted}

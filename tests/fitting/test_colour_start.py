@@ -9,7 +9,7 @@ from fitting.config import ConfigError
 from fitting.colour_start import colour_params, colour_start
 from fitting.problem import Problem
 
-from fit_fixtures import colour_sphere_scene, make_config  # noqa: E402
+from fit_fixtures import colour_problem, colour_sphere_scene, make_config  # noqa: E402
 
 
 def _render_loss(problem, values, spp=128):
@@ -82,13 +82,6 @@ def test_the_switch_must_be_a_boolean():
                           "fit": {"params": ["base_color"], "colour_start": "yes"}})
 
 
-def _colour_problem():
-    config = make_config(colour_sphere_scene(), ["base_color"], res=16, views=2, start_resolution=8,
-                         max_resolution=8)
-    problem = Problem.build(config)
-    return problem, {fp.key: problem.start_value(fp) for fp in problem.fitted}
-
-
 def test_a_scene_still_holding_gradient_tracking_maps_skips_the_colour_start_with_a_reason():
     """Dr.Jit refuses a forward-mode render while another live scene holds a gradient-tracking value put into a
     bitmap (seen: every joint corpus case after another fit in its process). The start is skipped, the scene
@@ -101,7 +94,7 @@ def test_a_scene_still_holding_gradient_tracking_maps_skips_the_colour_start_wit
     other = Problem.build(make_config(sphere_scene(stripes()), ["roughness"], start_resolution=8, max_resolution=8))
     rough = other.fitted[0]
     other.put_physical({rough.key: np.full_like(other.start_value(rough), 0.4)}, track=[rough.key])
-    problem, starts = _colour_problem()
+    problem, starts = colour_problem()
     found, record = colour_start(problem, starts, spp=8, seed=0)
     assert found == {} and "skipped" in record["skipped"] and record["params"] == ["base_color"]
     key = problem.fitted[0].key
@@ -123,6 +116,6 @@ def test_the_tutorial_loop_leaves_its_scene_without_gradient_tracking_maps():
     held = result["problem"]
     assert result["steps"] >= 1
     assert not any(dr.grad_enabled(held.params[fp.key]) for fp in held.fitted)
-    problem, starts = _colour_problem()
+    problem, starts = colour_problem()
     found, record = colour_start(problem, starts, spp=8, seed=0)
     assert problem.fitted[0].key in found and "skipped" not in record

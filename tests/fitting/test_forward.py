@@ -12,14 +12,7 @@ from fitting.forward import ForwardModeRefused, tangent_image
 from fitting.problem import Problem
 from fitting.uncertainty import texel_uncertainty
 
-from fit_fixtures import colour_sphere_scene, make_config, sphere_scene, stripes
-
-
-def _colour_problem():
-    config = make_config(colour_sphere_scene(), ["base_color"], res=16, views=2, start_resolution=8,
-                         max_resolution=8)
-    problem = Problem.build(config)
-    return problem, {fp.key: problem.start_value(fp) for fp in problem.fitted}
+from fit_fixtures import colour_problem, make_config, sphere_scene, stripes
 
 
 def _holding_gradients():
@@ -34,7 +27,7 @@ def test_the_tangent_image_is_the_renders_derivative():
     """Every texel of the base colour grown by one: the image's mean derivative matches a central difference of
     two renders at the same seed (to 5 %: the lobe choice depends on the colour, so a fixed seed is not exactly
     linear in it)."""
-    problem, starts = _colour_problem()
+    problem, starts = colour_problem()
     key = problem.fitted[0].key
     sensor = problem.sensors[0]
     leaves = problem.put_physical(starts, track=[key])
@@ -54,7 +47,7 @@ def test_a_refused_forward_render_names_its_cause_and_the_uncertainty_falls_back
     the uncertainty then takes each parameter's whole-move curvature from its random probes, says so in its
     notes, and its constant's sigma is near the exact directions' (once that scene is gone)."""
     other = _holding_gradients()
-    problem, starts = _colour_problem()
+    problem, starts = colour_problem()
     key = problem.fitted[0].key
     leaves = problem.put_physical(starts, track=[key])
     with pytest.raises(ForwardModeRefused, match="another scene in this process"):
@@ -66,7 +59,7 @@ def test_a_refused_forward_render_names_its_cause_and_the_uncertainty_falls_back
     assert all(np.all(np.isfinite(s)) for s in fallback.sigma.values())
     del other
     gc.collect()
-    problem, starts = _colour_problem()
+    problem, starts = colour_problem()
     exact = texel_uncertainty(problem, {key: np.asarray(starts[key])}, probes=8, spp=8, seed=1)
     assert not exact.notes
     ratio = np.asarray(fallback.constant_information[key]) / np.asarray(exact.constant_information[key])
