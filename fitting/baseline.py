@@ -36,8 +36,7 @@ def baseline_fit(config, seconds: float, resolution: int = 256, lr: float = 0.05
             opt[fp.key] = mi.TensorXf(np.ascontiguousarray(np.clip(start, 0.0, 1.0), np.float32).reshape(shape))
         else:
             value = np.asarray(problem.start_value(fp), np.float64).ravel() if given else np.full(fp.channels, 0.5)
-            opt[fp.key] = type(params[fp.key])(*[float(v) for v in value[: max(1, fp.channels)]]) \
-                if fp.channels > 1 else type(params[fp.key])(float(value[0]))
+            opt[fp.key] = type(params[fp.key])(*[float(v) for v in value[: fp.channels]])
     # The one concession: a bump height's `scale` follows the map's resolution (as pbrfit does), or a
     # 256² map could not even express the target's slopes and the comparison would measure a convention.
     for fp in problem.fitted:

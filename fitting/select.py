@@ -401,5 +401,5 @@ def fill_unseen(fp, pick: Candidate, options: list):
     return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
-__all__ = ["select_models", "widen_for_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate",
-           "candidates_for", "ORDER"]
+__all__ = ["select_models", "widen_for_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant",
+           "HeldOutJudge", "NO_EVIDENCE", "Candidate", "candidates_for", "ORDER"]

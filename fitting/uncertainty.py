@@ -352,8 +352,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                 probed_c[fp.key] += (_whole_sums(grads[0][fp.key], fp.channels) *
                                      _whole_sums(grads[1][fp.key], fp.channels) / probes)
             for keys, chans, block in wholes:
-                a, b = (np.concatenate([np.asarray(g[key]).reshape(-1, c).sum(axis=0) for key, c in zip(keys, chans)])
-                        for g in grads)
+                a, b = (np.concatenate([_whole_sums(g[key], c) for key, c in zip(keys, chans)]) for g in grads)
                 block += 0.5 * (np.outer(a, b) + np.outer(b, a)) / probes
             for group, grid, block in joint:
                 a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads)
