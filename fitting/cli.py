@@ -282,7 +282,8 @@ def _fit_command(args) -> int:
 
 
 def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool = False) -> int:
-    """``pbrfit fit``: 0 done, 1 diverged or failed late (best maps kept), 2 a user error, 130 interrupted."""
+    """``pbrfit fit``: 0 done, 1 diverged or failed late (best maps kept), 2 a user error or a fit that could not
+    start (its kernels failed to compile), 130 interrupted."""
     from scenes.errors import AssetError
 
     from . import ConfigError, FitError, fit, load_config

@@ -402,7 +402,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
         else:
             run.start()
             writer.targets(run.problem)
-        _compile(run)
+        _compile(run, folder)
         bar = writer.progress_bar(run)
         status, message, steps = "completed", "", 0
         try:
@@ -447,16 +447,24 @@ def _interrupted(run: FitRun, folder) -> tuple[str, str]:
 
 def _failure(error: BaseException, run: FitRun, folder) -> str:
     """The one-line message of a run that failed late, its traceback kept in ``errors.log``."""
-    import traceback
-
-    first = " ".join(str(error).split()) or type(error).__name__
-    message = (f"failed at step {run.state.step} ({type(error).__name__}: {first[:300]}); the best maps "
+    message = (f"failed at step {run.state.step} ({type(error).__name__}: {_first_line(error)}); the best maps "
                f"(step {run.state.best_step}) are kept")
     if folder:
-        with open(folder.path / "errors.log", "a") as log:
-            log.write(f"{message}\n{traceback.format_exc()}\n")
-        message += f"; details in {folder.path / 'errors.log'}"
+        message += _log_traceback(folder, message)
     return message
+
+
+def _first_line(error: BaseException) -> str:
+    return (" ".join(str(error).split()) or type(error).__name__)[:300]
+
+
+def _log_traceback(folder, message: str) -> str:
+    """Append the exception being handled to the folder's ``errors.log``; the clause that says where it is."""
+    import traceback
+
+    with open(folder.path / "errors.log", "a") as log:
+        log.write(f"{message}\n{traceback.format_exc()}\n")
+    return f"; details in {folder.path / 'errors.log'}"
 
 
 class _deferred_interrupt:
@@ -487,10 +495,23 @@ class _deferred_interrupt:
         return False
 
 
-def _compile(run: FitRun):
+def _compile(run: FitRun, folder):
     """Trace and compile the step's kernels before the clock starts; the second throw-away step, compiled, gives
-    the pace the progress bar plans with."""
-    run.step_seconds = run.warm_up(attempts=2)
+    the pace the progress bar plans with. A failure here (Dr.Jit refusing a kernel, memory running out) comes before
+    any step, so there is no answer to keep: it becomes one line (a ``FitError``) with the traceback in
+    ``errors.log``, and a resumed fit's checkpoint stays as it was."""
+    try:
+        run.step_seconds = run.warm_up(attempts=2)
+    except (KeyboardInterrupt, FitError):
+        raise
+    except Exception as error:  # noqa: BLE001  (turned into one line; the traceback goes to errors.log)
+        if "KeyboardInterrupt" in str(error):  # Dr.Jit re-raises a Ctrl-C inside its loops as a RuntimeError
+            raise KeyboardInterrupt from error
+        message = (f"the first step failed while its kernels compiled ({type(error).__name__}: "
+                   f"{_first_line(error)}); nothing was fitted")
+        if folder:
+            message = f"{folder.path}: {message}" + _log_traceback(folder, message)
+        raise FitError(message) from error
 
 
 class _Writer:

@@ -265,3 +265,33 @@ def test_the_command_says_a_checkpoint_is_kept_when_interrupted_early(tmp_path, 
     assert cli.run_fit_command(config, out, resume=True) == 130
     err = capsys.readouterr().err
     assert "state.npz is kept as it was; continue with --resume" in err and "nothing saved" not in err
+
+
+def _refuse_to_compile(message):
+    def warm_up(self, attempts=1):
+        raise RuntimeError(message)
+    return warm_up
+
+
+def test_a_failure_while_the_kernels_compile_is_one_line_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    from fitting.optimize import FitRun
+
+    out = _interrupted(tmp_path)
+    checkpoint = (out / "checkpoint" / CHECKPOINT_NAME).read_bytes()
+    monkeypatch.setattr(FitRun, "warm_up", _refuse_to_compile("jit_malloc(): out of memory!\n  (while compiling)"))
+    with pytest.raises(FitError) as caught:
+        fit(map_config(), out, resume=True)
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith(str(out))
+    assert ("failed while its kernels compiled (RuntimeError: jit_malloc(): out of memory! (while compiling)); "
+            "nothing was fitted; details in") in message
+    assert "Traceback" in (out / "errors.log").read_text()
+    assert (out / "checkpoint" / CHECKPOINT_NAME).read_bytes() == checkpoint, "the checkpoint is kept as it was"
+
+
+def test_a_ctrl_c_that_drjit_wraps_while_the_kernels_compile_is_an_interruption(tmp_path, monkeypatch):
+    from fitting.optimize import FitRun
+
+    monkeypatch.setattr(FitRun, "warm_up", _refuse_to_compile("drjit.while_loop(): KeyboardInterrupt"))
+    with pytest.raises(KeyboardInterrupt):
+        fit(map_config(), tmp_path / "out")
