@@ -18,6 +18,10 @@ and tutorial errors).
 
     python benchmarks/corpus.py [--cases atlas,dark,...] [--seconds 20] [--out benchmarks/out/corpus]
                                 [--results docs/results] [--list]
+    python benchmarks/corpus.py --merge A/corpus.json B/corpus.json [--results docs/results]
+
+``--merge`` joins runs made in parts (the whole protocol at 120 s is about two and a half hours on a 2-core
+machine) into one record and chart: the cases in the corpus's order, each with the command that measured it.
 
 A case whose asset is absent is skipped with a note; a case that fails is recorded with its one-line
 error and the run goes on.
@@ -107,6 +111,7 @@ def param_record(entry: dict, baseline_rmse) -> dict:
             "rmse_resolved": number(entry.get("rmse_resolved")),
             "resolved_fraction": number(entry.get("resolved_fraction")),
             "offset_invariant": bool(entry.get("offset_invariant")), "ladder": entry.get("ladder"),
+            "map_level": entry.get("map_level"),
             "baseline_rmse": base,
             "ratio": base / ours if base is not None and ours else None,
             "above_start": bool(ours is not None and start is not None and ours > start)}
@@ -199,9 +204,17 @@ def table_rows(records: dict) -> list[tuple]:
                 flags.append(rec["status"])
             rows.append((name, pname, _fmt(p["rmse_initial"]), _fmt(p["rmse_seen"]), _fmt(p["rmse_identifiable"]),
                          _fmt(p["identifiable_fraction"], percent=True), _fmt(p["calibration"], percent=True),
-                         p["model"] or "n/a", f"{rec['pbrfit']['seconds']:.0f}", _fmt(p["baseline_rmse"]),
+                         _model_text(p), f"{rec['pbrfit']['seconds']:.0f}", _fmt(p["baseline_rmse"]),
                          _fmt(p["ratio"], 1) + ("x" if p["ratio"] is not None else ""), ", ".join(flags)))
     return rows
+
+
+def _model_text(p: dict) -> str:
+    """The chosen model; a map with the ladder level it holds (``map 16x16``) where the record says."""
+    level = p.get("map_level")
+    if p["model"] == "map" and level:
+        return f"map {level[0]}x{level[1]}"
+    return p["model"] or "n/a"
 
 
 def print_table(records: dict):
@@ -279,6 +292,38 @@ def write_chart(results: Path, data: dict):
     chart(data["cases"], results / "corpus.png", note)
 
 
+def merge(paths: list[Path]) -> dict:
+    """One record from several runs' ``corpus.json`` (a protocol too long for one sitting run in parts): the cases in
+    the corpus's order, a case in several files taken from the last. The runs must share their budget per case;
+    each case keeps the command that measured it (``command``), and ``merged_from`` names every source."""
+    runs = []
+    for path in paths:
+        try:
+            data = json.loads(Path(path).read_text())
+            runs.append((Path(path), data, data["seconds_per_case"], data["cases"]))
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise UsageError(f"--merge: {path}: not a corpus record ({type(error).__name__}: {error})") from error
+    budgets = sorted({seconds for _, _, seconds, _ in runs})
+    if len(budgets) != 1:
+        raise UsageError("--merge: the runs have different budgets per case ("
+                         + ", ".join(f"{path}: {seconds:g} s" for path, _, seconds, _ in runs) + ")")
+    cases = {}
+    for path, data, _, records in runs:
+        for name, record in records.items():
+            cases[name] = dict(record, command=data.get("command"))
+    order = list(corpus_cases.cases())
+    ordered = {name: cases[name] for name in sorted(cases, key=lambda n: order.index(n) if n in order else len(order))}
+    machines = sorted({data.get("machine", "?") for _, data, _, _ in runs})
+    first = runs[0][1]
+    return {"benchmark": "corpus", "command": [data.get("command") for _, data, _, _ in runs],
+            "merged_from": [{"file": portable(str(path.resolve())), "command": data.get("command"),
+                             "cases": list(data["cases"])} for path, data, _, _ in runs],
+            "machine": machines[0] if len(machines) == 1 else machines, "mitsuba": first.get("mitsuba"),
+            "seconds_per_case": budgets[0], "full_budget": first.get("full_budget", corpus_cases.SECONDS),
+            "targets": TARGETS, "skipped": sorted({n for _, d, _, _ in runs for n in d.get("skipped", [])} - set(cases)),
+            "cases": ordered}
+
+
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cases", help="comma-separated case names (default: all)")
@@ -288,6 +333,8 @@ def parse(argv):
     parser.add_argument("--out", default=str(OUT), help="the fits' output folders (one per case)")
     parser.add_argument("--results", default=str(RESULTS), help="where corpus.json and corpus.png go")
     parser.add_argument("--list", action="store_true", help="list the cases and exit")
+    parser.add_argument("--merge", nargs="+", metavar="JSON", help="write one corpus.json and corpus.png from "
+                        "earlier runs' records (a case in several, from the last) and print its table; fits nothing")
     args = parser.parse_args(argv)
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")
@@ -301,6 +348,16 @@ def main(argv=None) -> int:
     except UsageError as error:
         print(f"pbrfit: error: {error}", file=sys.stderr)
         return 2
+    if args.merge:
+        try:
+            data = merge([Path(p) for p in args.merge])
+        except UsageError as error:
+            print(f"pbrfit: error: {error}", file=sys.stderr)
+            return 2
+        write_results(Path(args.results), data, data["cases"])
+        print_table(data["cases"])
+        print(f"\nmerged {len(args.merge)} runs; wrote {Path(args.results) / 'corpus.json'} and corpus.png")
+        return 0
     if args.list:
         for name, build in corpus_cases.cases().items():
             case = build()

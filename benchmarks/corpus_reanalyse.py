@@ -8,7 +8,10 @@ estimates of the original run. It prints, per parameter, the original report's f
 writes both to a JSON record.
 
     python benchmarks/corpus_reanalyse.py --fits /tmp/c120/out --cases waterbottle_sky --seconds 120 \\
-        --results /tmp/reanalysed
+        --results /tmp/reanalysed [--set fitting.coarse.COARSER_LEVELS=0]
+
+``--set`` changes a module constant of the analysis for the run: the same estimates analysed with and without a
+part of it.
 """
 from __future__ import annotations
 
@@ -26,7 +29,26 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
-FIGURES = ("model", "regions", "rmse_seen", "rmse_identifiable", "identifiable_fraction", "calibration")
+FIGURES = ("model", "regions", "map_level", "rmse_seen", "rmse_identifiable", "identifiable_fraction",
+           "calibration")
+
+
+def override(assignment: str):
+    """``--set fitting.coarse.COARSER_LEVELS=0``: a module constant of the analysis, changed for this run (an
+    ablation on the very same estimates); returns (name, {"was": ..., "now": ...}) for the record."""
+    import ast
+    import importlib
+
+    name, _, text = assignment.partition("=")
+    module_name, _, attribute = name.strip().rpartition(".")
+    try:
+        module = importlib.import_module(module_name)
+        old = getattr(module, attribute)
+        value = ast.literal_eval(text.strip())
+    except (ImportError, AttributeError, ValueError, SyntaxError) as error:
+        raise SystemExit(f"pbrfit: error: --set {assignment}: {type(error).__name__}: {error}") from error
+    setattr(module, attribute, value)
+    return name.strip(), {"was": repr(old), "now": repr(value)}
 
 
 def figures(report: dict) -> dict:
@@ -57,10 +79,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=120, help="the budget the fits ran with")
     parser.add_argument("--steps", type=int, default=None, help="the step count they ran with, if any")
     parser.add_argument("--results", type=Path, default=Path("reanalysed"))
+    parser.add_argument("--set", action="append", default=[], metavar="MODULE.NAME=VALUE",
+                        help="change a module constant of the analysis for this run, e.g. "
+                             "fitting.coarse.COARSER_LEVELS=0 (repeatable)")
     args = parser.parse_args(argv)
+    changed = dict(override(a) for a in args.set)
     args.results.mkdir(parents=True, exist_ok=True)
     record = {"benchmark": "corpus_reanalyse", "command": " ".join(sys.argv), "machine": platform.processor() or
-              platform.machine(), "cases": {}}
+              platform.machine(), "changed": changed, "cases": {}}
     for name in args.cases.split(","):
         done = record["cases"][name] = reanalyse(name, args.fits, args.results / "out", args.seconds, args.steps)
         print(f"\n== {name} ({done['iterations']} steps; analysis {done['analysis_seconds']:.0f} s)")

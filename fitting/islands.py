@@ -126,7 +126,7 @@ def _inside(a, b, c, q) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- grids
-def _parents(fine_shape, coarse_shape) -> np.ndarray:
+def parent_texels(fine_shape, coarse_shape) -> np.ndarray:
     """(H * W,) flat index of the coarse texel holding each fine texel's centre."""
     (H, W), (h, w) = fine_shape, coarse_shape
     rows = np.minimum(((np.arange(H) + 0.5) * h / H).astype(np.int64), h - 1)
@@ -139,7 +139,7 @@ def majority_labels(fine_labels: np.ndarray, shape) -> np.ndarray:
     (gutter texels do not vote, so that a small island survives at a coarse level); -1 where none."""
     h, w = int(shape[0]), int(shape[1])
     out = np.full(h * w, -1, np.int64)
-    parent = _parents(fine_labels.shape, (h, w))
+    parent = parent_texels(fine_labels.shape, (h, w))
     flat = fine_labels.ravel()
     keep = flat >= 0
     if not keep.any():
@@ -152,7 +152,7 @@ def majority_labels(fine_labels: np.ndarray, shape) -> np.ndarray:
     return out.reshape(h, w)
 
 
-def _nearest_of(mask: np.ndarray) -> np.ndarray:
+def nearest_texel(mask: np.ndarray) -> np.ndarray:
     """(h * w,) flat index of the nearest texel where ``mask`` is true (Euclidean, in texels)."""
     from scipy import ndimage
 
@@ -182,7 +182,7 @@ class IslandAtlas:
         shape = (int(shape[0]), int(shape[1]))
         if shape not in self._labels:
             if shape[0] * shape[1] > self.fine_labels.size:  # finer than the atlas (a full-size map): nearest
-                rows = _parents(shape, self.fine_shape).reshape(shape)
+                rows = parent_texels(shape, self.fine_shape).reshape(shape)
                 self._labels[shape] = self.fine_labels.ravel()[rows]
             else:
                 self._labels[shape] = majority_labels(self.fine_labels, shape)
@@ -209,7 +209,7 @@ class IslandAtlas:
     def _downsample(self, flat: np.ndarray, source, target) -> np.ndarray:
         """Per target texel, the mean of the source texels of its own island whose centres it holds."""
         src, tgt = self.labels(source).ravel(), self.labels(target).ravel()
-        parent = _parents(source, target)
+        parent = parent_texels(source, target)
         keep = (src >= 0) & (src == tgt[parent])
         n = target[0] * target[1]
         counts = np.bincount(parent[keep], minlength=n).astype(np.float64)
@@ -220,7 +220,7 @@ class IslandAtlas:
             return resize(flat.reshape(*source, -1), target).reshape(n, -1)
         out = np.zeros((n, flat.shape[1]))
         out[valued] = sums[valued] / counts[valued, None]
-        return out[_nearest_of(valued.reshape(target))]  # the rest padded from the nearest valued texel
+        return out[nearest_texel(valued.reshape(target))]  # the rest padded from the nearest valued texel
 
     def upsample_operator(self, coarse_shape, fine_shape) -> tuple[np.ndarray, np.ndarray]:
         """(index (N, 4), weight (N, 4)): each of the N fine texels as a weighted sum of 4 coarse texels
@@ -285,7 +285,7 @@ def _island_bilinear(coarse_labels: np.ndarray, fine_labels: np.ndarray) -> tupl
     weight[ok] /= total[ok, None]
     _nearest_same_island(index, weight, np.flatnonzero(island & ~ok), coarse_labels, fine_labels)
     if island.any():  # gutter texels copy the operator of their nearest island texel: padding across seams
-        nearest = _nearest_of(island.reshape(fine_labels.shape))
+        nearest = nearest_texel(island.reshape(fine_labels.shape))
         index, weight = index[nearest], weight[nearest]
     return index, weight
 
@@ -321,4 +321,5 @@ def atlas_for(shapes, fine_shape) -> IslandAtlas | None:
     return atlas if atlas.count >= 2 else None
 
 
-__all__ = ["IslandAtlas", "atlas_for", "mesh_uv_triangles", "triangle_islands", "rasterise", "majority_labels"]
+__all__ = ["IslandAtlas", "atlas_for", "mesh_uv_triangles", "triangle_islands", "rasterise", "majority_labels",
+           "parent_texels", "nearest_texel"]

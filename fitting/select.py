@@ -9,6 +9,9 @@ After a fit, each map has these candidate answers, from the most degrees of free
   their share of prior information raised the held-out loss of a 16² stripes fit from 0.0022 to 0.0083:
   texels that no pixel hits directly still learn through their bilinear neighbours, which the diagonal
   curvature misses; the judge below rejects sharing where the same happens);
+- ``map`` at a coarser ladder level (``fitting.coarse``): the fitted map brought down to one of the ladder's
+  coarser levels and back, charged for the coarse level's texels only: where the views support no more than
+  that, the finest level's extra texels were spent on noise;
 - ``regions``: one constant per region of a partition the scene offers (``fitting.regions.partitions``:
   base-colour clusters in Oklab, UV islands), each a candidate;
 - ``constant``: one value per channel, the information-weighted mean of the map's texels (what a constant
@@ -35,6 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .coarse import coarser_map, coarser_shapes
 from .flips import try_flips
 from .refine import refit
 from .regions import fit_regions, partitions, region_sigmas, region_values, shared_map
@@ -141,6 +145,7 @@ class Candidate:
     dof: int
     detail: str = ""
     regions: object = None  # regions: the ``fitting.regions.RegionModel`` it came from
+    resolution: tuple | None = None  # a map: the (h, w) of the ladder level it holds (a coarser one: fewer texels)
 
     @property
     def label(self) -> str:
@@ -158,23 +163,31 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
     if fp.kind != "map":
         return [Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels), held]
     sigma = np.asarray(sigma, np.float64)
-    found = [Candidate("map", answer, sigma, int(answer.size))]
-    if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
-        return found + [held]
+    fine = Candidate("map", answer, sigma, int(answer.size), resolution=tuple(answer.shape[:2]))
     lo, hi = fp.mapping.lo, fp.mapping.hi
     whole = None
     if whole_variance and fp.key in whole_variance:
         whole = np.asarray(whole_variance[fp.key], np.float64).ravel()[: fp.channels]
+    coarser = []
+    for shape in coarser_shapes([fp.shape_at(level) for level in range(len(fp.levels))], answer.shape):
+        coarse, coarse_sigma = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole)
+        coarser.append(Candidate("map", coarse, coarse_sigma, shape[0] * shape[1] * fp.channels,
+                                 f"{shape[0]}x{shape[1]}, coarser", resolution=shape))
+    if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
+        return [fine] + coarser + [held]
     models = [fit_regions(partition, answer, sigma, lo, hi, whole) for partition in partitions(problem, fp, answers)]
+    regions = []
     for model in models:
         region_answer, region_sigma = model.as_map()
-        found.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
-                               model.partition.name, model))
+        regions.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
+                                 model.partition.name, model))
+    shared = []
     if models:
         # Sharing follows the partition whose constants leave the least unexplained spread in the texels.
         best = min(models, key=lambda m: float(np.sum(m.shares @ (m.sigma ** 2))))
-        shared, shared_sigma = shared_map(best, answer, sigma, lo, hi)
-        found.insert(1, Candidate("shared", shared, shared_sigma, int(answer.size), best.partition.name))
+        answer_shared, sigma_shared = shared_map(best, answer, sigma, lo, hi)
+        shared = [Candidate("shared", answer_shared, sigma_shared, int(answer.size), best.partition.name)]
+    found = [fine] + shared + coarser + regions
     const = information_weighted_constant(answer, sigma, fp.channels)
     const_sigma = None
     if constant_sigma and fp.key in constant_sigma:
@@ -312,6 +325,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                  "evidence_standard_error": standard_errors[fp.name], "judged_on": judge.description}
         if pick.model in ("regions", "shared"):
             entry["regions"] = pick.detail.split(", ")[0]
+        if pick.resolution is not None:  # the ladder level it holds (the grid it is written on is ``resolution``)
+            entry["map_level"] = list(pick.resolution)
         if fp.key in refitted:
             entry["refitted"] = True
         if no_evidence.get(fp.key):

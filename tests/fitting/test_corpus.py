@@ -48,3 +48,32 @@ def test_the_benchmarks_module_reexports_the_package():
 
     assert corpus_cases.cases is corpus.cases and corpus_cases.case_dark is corpus.case_dark
     assert set(corpus_cases.cases()) == set(corpus.cases()) and len(corpus.cases()) == 20
+
+
+def _run_record(path, seconds, cases):
+    import json
+
+    record = {"benchmark": "corpus", "command": f"python benchmarks/corpus.py --cases {','.join(cases)}",
+              "machine": "2-core CPU", "mitsuba": "3.9.1", "seconds_per_case": seconds, "full_budget": 120.0,
+              "skipped": [], "cases": {name: {"title": name, "params": {}, "value": value}
+                                       for name, value in cases.items()}}
+    path.write_text(json.dumps(record))
+    return path
+
+
+def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_path):
+    from benchmarks import corpus as runner
+
+    first = _run_record(tmp_path / "a.json", 120.0, {"waterbottle_sky": 1, "atlas": 1})
+    second = _run_record(tmp_path / "b.json", 120.0, {"dark": 2, "atlas": 2})
+    merged = runner.merge([first, second])
+    assert list(merged["cases"]) == ["atlas", "dark", "waterbottle_sky"]
+    assert merged["cases"]["atlas"]["value"] == 2 and merged["cases"]["waterbottle_sky"]["value"] == 1
+    assert merged["cases"]["dark"]["command"].endswith("--cases dark,atlas")
+    assert [m["cases"] for m in merged["merged_from"]] == [["waterbottle_sky", "atlas"], ["dark", "atlas"]]
+    other = _run_record(tmp_path / "c.json", 40.0, {"dark": 3})
+    with pytest.raises(runner.UsageError, match=r"different budgets per case .*c\.json: 40 s"):
+        runner.merge([first, other])
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(runner.UsageError, match=r"broken\.json: not a corpus record"):
+        runner.merge([first, tmp_path / "broken.json"])

@@ -1,0 +1,99 @@
+"""Coarser maps: a fitted map at its ladder's coarser levels, each a candidate of fewer degrees of freedom.
+
+The ladder fixes a map's finest level before the fit, from how many pixels see each texel
+(``fitting.resample.choose_finest``), and spends the second half of the budget there. Where the views support
+only a coarser map, the finest level's extra texels are spent on noise and on trades with the material's
+other maps (the ``smooth`` corpus case ended worse at 120 s than at 40 s), and nothing chose the resolution
+by evidence. So each coarser level of the ladder offers the fitted map brought down to it, and the judge
+(``fitting.select``) weighs it like any other model, charged for its own texels.
+
+A coarse texel holds the information-weighted mean of the fine texels whose centres it holds (weights
+``1 / sigma²``, a prior of the range's spread around the map's mean, so a coarse texel no view sees keeps
+the mean and the prior's spread). Within UV islands where the map has an atlas (``fitting.islands``): only the
+texels of the coarse texel's own island count, and the map is brought back up island by island, as the fit's
+own ladder does. The candidate is that coarse map brought back to the fine grid (bilinear, as the renderer
+reads a coarse texture), so ``maps/<param>.exr`` stays on one grid whatever the judge picks.
+
+A coarse texel's sigma is the least-squares sigma of its mean (floored, like a region's, by the whole
+parameter's coupled variance over the texel's share of the map's information) plus the detail the coarse map
+cannot draw: the mean excess, beyond their own noise, of the squared differences between its *resolved* fine
+texels and the coarse map's reconstruction there. A truth with detail at the finest level must not report a
+coarse map's confidence.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .islands import nearest_texel, parent_texels
+from .regions import RESOLVED_SIGMA
+from .resample import resize
+
+#: How many of the ladder's coarser levels are offered (the nearest first): each costs the judge one render of
+#: every view, and the levels further down the ladder are what the region models already cover.
+COARSER_LEVELS = 2
+
+
+def coarser_shapes(levels_shapes: list, fine_shape) -> list[tuple[int, int]]:
+    """The coarser ladder levels' (h, w) to offer for a map of ``fine_shape``, the nearest first."""
+    fine = (int(fine_shape[0]), int(fine_shape[1]))
+    shapes = [tuple(int(v) for v in s[:2]) for s in levels_shapes]
+    coarser = [s for s in shapes if s[0] * s[1] < fine[0] * fine[1]]
+    return list(dict.fromkeys(reversed(coarser)))[:COARSER_LEVELS]
+
+
+def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_variance=None):
+    """(answer, sigma), both on ``answer``'s grid (h, w, C): the map brought down to ``shape`` and back up (see
+    the module docstring). ``atlas``: the map's ``IslandAtlas`` or None; ``whole_variance`` (C,): the variance
+    of the parameter moved as a whole (``fitting.uncertainty``), the floor of each coarse texel's."""
+    answer = np.asarray(answer, np.float64)
+    fine_shape, channels = answer.shape[:2], answer.shape[-1]
+    coarse_shape = (int(shape[0]), int(shape[1]))
+    n = coarse_shape[0] * coarse_shape[1]
+    a = answer.reshape(-1, channels)
+    s = np.maximum(np.asarray(sigma, np.float64).reshape(-1, channels), 1e-6)
+    w = 1.0 / s ** 2
+    prior_var = (hi - lo) ** 2 / 12.0
+    mean = (w * a).sum(axis=0) / w.sum(axis=0)
+
+    parent = parent_texels(fine_shape, coarse_shape)
+    keep = np.ones(parent.shape, bool)
+    if atlas is not None:  # a fine texel counts only towards a coarse texel of its own island
+        fine_labels, coarse_labels = atlas.labels(fine_shape).ravel(), atlas.labels(coarse_shape).ravel()
+        keep = (fine_labels >= 0) & (fine_labels == coarse_labels[parent])
+
+    def per_coarse(values):  # (N, C) fine values summed into their coarse texels -> (n, C)
+        return np.stack([np.bincount(parent[keep], weights=values[keep, c], minlength=n) for c in range(channels)], -1)
+
+    information = per_coarse(w)
+    values = (per_coarse(w * a) + mean / prior_var) / (information + 1.0 / prior_var)
+    variance = 1.0 / (information + 1.0 / prior_var)
+    if whole_variance is not None:
+        share = information / np.maximum(w.sum(axis=0), 1e-300)
+        floor = np.ravel(whole_variance)[:channels] / np.maximum(share, 1e-12)
+        variance = np.minimum(np.maximum(variance, floor), prior_var)
+    values = np.clip(values, lo, hi)
+    if atlas is not None:  # a coarse texel of no island (a gutter) reads its nearest island texel, as the ladder's
+        valued = np.bincount(parent[keep], minlength=n) > 0
+        if valued.any():
+            nearest = nearest_texel(valued.reshape(coarse_shape))
+            values, variance = values[nearest], variance[nearest]
+
+    def up(image):
+        image = image.reshape(*coarse_shape, channels)
+        return (atlas.resize(image, fine_shape) if atlas is not None else resize(image, fine_shape)).reshape(-1, channels)
+
+    reconstruction = np.clip(up(values), lo, hi)
+    # The detail the coarse map cannot draw, seen in the resolved fine texels beyond their noise.
+    resolved = (s <= RESOLVED_SIGMA * (hi - lo)) & keep[:, None]
+    excess = np.where(resolved, np.maximum((a - reconstruction) ** 2 - s ** 2, 0.0), 0.0)
+    counts = np.stack([np.bincount(parent[keep], weights=resolved[keep, c].astype(np.float64), minlength=n)
+                       for c in range(channels)], -1)
+    detail = np.where(counts > 0, per_coarse(excess) / np.maximum(counts, 1.0), 0.0)
+    if atlas is not None and valued.any():
+        detail = detail[nearest]
+    total = np.minimum(variance + detail, prior_var)
+    fine_sigma = np.sqrt(np.clip(up(total), 0.0, prior_var))
+    return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape)
+
+
+__all__ = ["coarser_shapes", "coarser_map", "COARSER_LEVELS"]

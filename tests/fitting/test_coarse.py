@@ -1,0 +1,77 @@
+"""Coarser maps (fitting/coarse.py): the ladder's coarser levels offered, a smooth map kept and confident, detail the
+coarse level cannot draw in its sigma, unseen texels from their resolved neighbours, no mixing across UV islands."""
+import numpy as np
+
+from fitting.coarse import COARSER_LEVELS, coarser_map, coarser_shapes
+from fitting.islands import IslandAtlas
+
+FINE = 32
+PRIOR = 1.0 / np.sqrt(12.0)  # the spread of a parameter in [0, 1]
+
+
+def ramp():
+    y, x = np.mgrid[0:FINE, 0:FINE] / (FINE - 1)
+    return (0.2 + 0.3 * x + 0.2 * y)[..., None]
+
+
+def test_the_nearest_coarser_ladder_levels_are_offered():
+    levels = [(8, 8, 1), (16, 16, 1), (32, 32, 1)]
+    assert coarser_shapes(levels, (32, 32, 1)) == [(16, 16), (8, 8)][:COARSER_LEVELS]
+    assert coarser_shapes(levels[:1], (8, 8, 1)) == []
+
+
+def test_a_smooth_map_survives_a_coarser_level_with_its_confidence():
+    answer, sigma = ramp(), np.full((FINE, FINE, 1), 0.01)
+    coarse, coarse_sigma = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
+    inner = (slice(1, -1), slice(1, -1))  # bilinear reconstruction is exact for a ramp away from the borders
+    assert np.max(np.abs(coarse - answer)[inner]) < 1e-3
+    # Four fine texels' information in each coarse texel, nothing the coarse map misses: about half the sigma.
+    assert 0.004 < np.median(coarse_sigma) < 0.008
+
+
+def test_detail_the_coarse_level_cannot_draw_goes_into_its_sigma():
+    checker = 0.5 + 0.2 * ((np.indices((FINE, FINE)).sum(axis=0) % 2) * 2 - 1)[..., None]
+    sigma = np.full((FINE, FINE, 1), 0.01)
+    coarse, coarse_sigma = coarser_map(checker, sigma, (16, 16), 0.0, 1.0)
+    assert np.allclose(coarse, 0.5, atol=1e-6), "the block means of a fine checker are its middle"
+    # Every resolved texel is 0.2 from what the coarse map draws there: the sigma says so.
+    assert np.all(coarse_sigma > 0.18) and np.all(coarse_sigma <= PRIOR + 1e-12)
+
+
+def test_texels_no_view_resolves_take_their_coarse_neighbours_value():
+    answer, sigma = ramp(), np.full((FINE, FINE, 1), 0.01)
+    answer[10, 10] = answer[13, 12] = 0.95  # unseen: the fit left them wherever, with the prior's spread
+    sigma[10, 10] = sigma[13, 12] = PRIOR
+    coarse, _ = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
+    assert np.max(np.abs(coarse - ramp())[9:15, 9:15]) < 0.01
+
+
+def test_a_coarser_map_never_mixes_two_islands():
+    labels = np.full((FINE, FINE), -1)
+    labels[:, :15] = 0  # two islands with a gutter between them, the border inside a coarse texel's span
+    labels[:, 17:] = 1
+    answer = np.where(labels[..., None] == 0, 0.2, 0.8)
+    answer[labels < 0] = 0.5
+    coarse, coarse_sigma = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0,
+                                       atlas=IslandAtlas(labels))
+    assert np.allclose(coarse[labels == 0], 0.2, atol=1e-3) and np.allclose(coarse[labels == 1], 0.8, atol=1e-3)
+    assert np.max(coarse_sigma[labels >= 0]) < 0.01, "a constant per island has no detail to miss"
+    plain, _ = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0)
+    assert np.max(np.abs(plain[labels == 0] - 0.2)) > 0.1, "without the atlas the border texels would blend"
+
+
+def test_a_map_fitted_finer_than_the_views_support_comes_out_at_a_coarser_level():
+    """A smooth roughness on a ladder to 32² seen by four 24² views (fewer pixels on the sphere than texels): the
+    judge takes a coarser level, and it is nearer the truth than the finest level's map. Measured here: 8x8,
+    0.048 against 0.058."""
+    from fitting import fit
+
+    from fit_fixtures import make_config, sphere_scene
+
+    truth = (0.25 + 0.4 * np.mgrid[0:FINE, 0:FINE][1] / (FINE - 1)).astype(np.float32)  # a ramp around the sphere
+    result = fit(make_config(sphere_scene(truth), ["roughness"], res=24, views=4,
+                             iterations=120, spp=4, start_resolution=4, max_resolution=32))
+    entry = result.report["params"]["roughness"]
+    finest = [h["map_error"]["roughness"] for h in result.report["history"] if "map_error" in h][-1]
+    assert entry["model"] == "map" and entry["map_level"][0] < 32, entry["evidence"]
+    assert entry["rmse_seen"] < finest - 0.005, (entry["rmse_seen"], finest)
