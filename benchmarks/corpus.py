@@ -18,10 +18,11 @@ and tutorial errors).
 
     python benchmarks/corpus.py [--cases atlas,dark,...] [--seconds 20] [--out benchmarks/out/corpus]
                                 [--results docs/results] [--list]
-    python benchmarks/corpus.py --merge A/corpus.json B/corpus.json [--results docs/results]
+    python benchmarks/corpus.py --merge A/corpus.json R/reanalysed.json B/corpus.json [--results docs/results]
 
 ``--merge`` joins runs made in parts (the whole protocol at 120 s is about two and a half hours on a 2-core
-machine) into one record and chart: the cases in the corpus's order, each with the command that measured it.
+machine) into one record and chart: the cases in the corpus's order, each with the command that measured it; a
+reanalysis record (``benchmarks/corpus_reanalyse.py``) in the list applies to the runs before it.
 
 A case whose asset is absent is skipped with a note; a case that fails is recorded with its one-line
 error and the run goes on.
@@ -293,35 +294,59 @@ def write_chart(results: Path, data: dict):
 
 
 def merge(paths: list[Path]) -> dict:
-    """One record from several runs' ``corpus.json`` (a protocol too long for one sitting run in parts): the cases in
-    the corpus's order, a case in several files taken from the last. The runs must share their budget per case;
-    each case keeps the command that measured it (``command``), and ``merged_from`` names every source."""
-    runs = []
-    for path in paths:
+    """One record from several runs' ``corpus.json`` (a protocol too long for one sitting run in parts), in order:
+    a case in several runs is taken from the last, and a record of ``benchmarks/corpus_reanalyse.py`` (the same
+    fits analysed again) replaces the figures it gives (model, errors, identifiable fraction, calibration) of the
+    cases merged before it. The runs must share their budget per case; the cases come in the corpus's order, each
+    with the command that measured it (``command``) and the one that analysed it again (``analysis``), and
+    ``merged_from`` names every source."""
+    sources, cases, budgets = [], {}, {}
+    for path in map(Path, paths):
         try:
-            data = json.loads(Path(path).read_text())
-            runs.append((Path(path), data, data["seconds_per_case"], data["cases"]))
+            data = json.loads(path.read_text())
+            records = data["cases"]
+            reanalysis = data.get("benchmark") == "corpus_reanalyse"
+            if not reanalysis:
+                budgets[path] = float(data["seconds_per_case"])
         except (OSError, ValueError, KeyError, TypeError) as error:
             raise UsageError(f"--merge: {path}: not a corpus record ({type(error).__name__}: {error})") from error
-    budgets = sorted({seconds for _, _, seconds, _ in runs})
-    if len(budgets) != 1:
+        sources.append((path, data))
+        if not reanalysis:
+            cases.update({name: dict(record, command=data.get("command")) for name, record in records.items()})
+            continue
+        for name, done in records.items():
+            if name not in cases:
+                raise UsageError(f"--merge: {path}: case {name!r} is in none of the runs merged before it")
+            cases[name] = dict(cases[name], params=_reanalysed(cases[name]["params"], done.get("after", {})),
+                               analysis=data.get("command"))
+    if len(set(budgets.values())) > 1:
         raise UsageError("--merge: the runs have different budgets per case ("
-                         + ", ".join(f"{path}: {seconds:g} s" for path, _, seconds, _ in runs) + ")")
-    cases = {}
-    for path, data, _, records in runs:
-        for name, record in records.items():
-            cases[name] = dict(record, command=data.get("command"))
+                         + ", ".join(f"{path}: {seconds:g} s" for path, seconds in budgets.items()) + ")")
+    if not budgets:
+        raise UsageError("--merge: no corpus run among the files, only reanalyses")
     order = list(corpus_cases.cases())
     ordered = {name: cases[name] for name in sorted(cases, key=lambda n: order.index(n) if n in order else len(order))}
-    machines = sorted({data.get("machine", "?") for _, data, _, _ in runs})
-    first = runs[0][1]
-    return {"benchmark": "corpus", "command": [data.get("command") for _, data, _, _ in runs],
+    runs = [data for path, data in sources if path in budgets]
+    machines = sorted({data.get("machine", "?") for data in runs})
+    return {"benchmark": "corpus", "command": [data.get("command") for data in runs],
             "merged_from": [{"file": portable(str(path.resolve())), "command": data.get("command"),
-                             "cases": list(data["cases"])} for path, data, _, _ in runs],
-            "machine": machines[0] if len(machines) == 1 else machines, "mitsuba": first.get("mitsuba"),
-            "seconds_per_case": budgets[0], "full_budget": first.get("full_budget", corpus_cases.SECONDS),
-            "targets": TARGETS, "skipped": sorted({n for _, d, _, _ in runs for n in d.get("skipped", [])} - set(cases)),
-            "cases": ordered}
+                             "cases": list(data["cases"])} for path, data in sources],
+            "machine": machines[0] if len(machines) == 1 else machines, "mitsuba": runs[0].get("mitsuba"),
+            "seconds_per_case": next(iter(budgets.values())),
+            "full_budget": runs[0].get("full_budget", corpus_cases.SECONDS), "targets": TARGETS,
+            "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered}
+
+
+def _reanalysed(params: dict, after: dict) -> dict:
+    """A case's parameter records with a reanalysis's figures in place (the ratio and the flag follow them)."""
+    out = {}
+    for name, p in params.items():
+        p = dict(p, **{k: v for k, v in after.get(name, {}).items() if k != "regions"})
+        ours, base, start = p["rmse_seen"], p["baseline_rmse"], p["rmse_initial"]
+        p.update(ratio=base / ours if base is not None and ours else None,
+                 above_start=bool(ours is not None and start is not None and ours > start))
+        out[name] = p
+    return out
 
 
 def parse(argv):
@@ -334,7 +359,8 @@ def parse(argv):
     parser.add_argument("--results", default=str(RESULTS), help="where corpus.json and corpus.png go")
     parser.add_argument("--list", action="store_true", help="list the cases and exit")
     parser.add_argument("--merge", nargs="+", metavar="JSON", help="write one corpus.json and corpus.png from "
-                        "earlier runs' records (a case in several, from the last) and print its table; fits nothing")
+                        "earlier runs' records, in order (a case in several, from the last; a corpus_reanalyse.py "
+                        "record replaces the figures of the cases merged before it) and print its table; fits nothing")
     args = parser.parse_args(argv)
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")

@@ -72,11 +72,11 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
         floor = np.ravel(whole_variance)[:channels] / np.maximum(share, 1e-12)
         variance = np.minimum(np.maximum(variance, floor), prior_var)
     values = np.clip(values, lo, hi)
-    if atlas is not None:  # a coarse texel of no island (a gutter) reads its nearest island texel, as the ladder's
-        valued = np.bincount(parent[keep], minlength=n) > 0
-        if valued.any():
-            nearest = nearest_texel(valued.reshape(coarse_shape))
-            values, variance = values[nearest], variance[nearest]
+    nearest = None  # a coarse texel of no island (a gutter) reads its nearest island texel, as the ladder's do
+    valued = np.bincount(parent[keep], minlength=n) > 0
+    if atlas is not None and valued.any():
+        nearest = nearest_texel(valued.reshape(coarse_shape))
+        values, variance = values[nearest], variance[nearest]
 
     def up(image):
         image = image.reshape(*coarse_shape, channels)
@@ -86,10 +86,9 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     # The detail the coarse map cannot draw, seen in the resolved fine texels beyond their noise.
     resolved = (s <= RESOLVED_SIGMA * (hi - lo)) & keep[:, None]
     excess = np.where(resolved, np.maximum((a - reconstruction) ** 2 - s ** 2, 0.0), 0.0)
-    counts = np.stack([np.bincount(parent[keep], weights=resolved[keep, c].astype(np.float64), minlength=n)
-                       for c in range(channels)], -1)
+    counts = per_coarse(resolved.astype(np.float64))
     detail = np.where(counts > 0, per_coarse(excess) / np.maximum(counts, 1.0), 0.0)
-    if atlas is not None and valued.any():
+    if nearest is not None:
         detail = detail[nearest]
     total = np.minimum(variance + detail, prior_var)
     fine_sigma = np.sqrt(np.clip(up(total), 0.0, prior_var))

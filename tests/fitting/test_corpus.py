@@ -55,8 +55,10 @@ def _run_record(path, seconds, cases):
 
     record = {"benchmark": "corpus", "command": f"python benchmarks/corpus.py --cases {','.join(cases)}",
               "machine": "2-core CPU", "mitsuba": "3.9.1", "seconds_per_case": seconds, "full_budget": 120.0,
-              "skipped": [], "cases": {name: {"title": name, "params": {}, "value": value}
-                                       for name, value in cases.items()}}
+              "skipped": [], "cases": {name: {"title": name, "value": value, "params": {"roughness": {
+                  "rmse_initial": 0.2, "rmse_seen": 0.1, "baseline_rmse": 0.3, "calibration": 0.5, "model": "map",
+                  "above_start": False}}}
+                  for name, value in cases.items()}}
     path.write_text(json.dumps(record))
     return path
 
@@ -77,3 +79,24 @@ def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_p
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(runner.UsageError, match=r"broken\.json: not a corpus record"):
         runner.merge([first, tmp_path / "broken.json"])
+
+
+def test_a_reanalysis_of_the_same_fits_replaces_their_figures_in_a_merge(tmp_path):
+    import json
+
+    from benchmarks import corpus as runner
+
+    run = _run_record(tmp_path / "a.json", 120.0, {"dark": 1, "atlas": 1})
+    again = tmp_path / "re.json"
+    figures = {"rmse_seen": 0.25, "calibration": 0.97, "model": "regions", "regions": "base colour (4)"}
+    again.write_text(json.dumps({"benchmark": "corpus_reanalyse", "command": "reanalyse",
+                                 "cases": {"dark": {"after": {"roughness": figures}}}}))
+    later = _run_record(tmp_path / "b.json", 120.0, {"atlas": 2})
+    merged = runner.merge([run, again, later])
+    dark, atlas = merged["cases"]["dark"]["params"]["roughness"], merged["cases"]["atlas"]["params"]["roughness"]
+    assert (dark["calibration"], dark["model"], dark["rmse_seen"]) == (0.97, "regions", 0.25)
+    assert dark["above_start"] and abs(dark["ratio"] - 1.2) < 1e-12 and merged["cases"]["dark"]["analysis"] == "reanalyse"
+    assert (atlas["calibration"], atlas["model"]) == (0.5, "map") and not atlas["above_start"]
+    assert merged["cases"]["atlas"]["value"] == 2 and "analysis" not in merged["cases"]["atlas"]
+    with pytest.raises(runner.UsageError, match=r"case 'dark' is in none of the runs merged before it"):
+        runner.merge([again, run])
