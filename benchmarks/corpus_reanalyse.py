@@ -10,8 +10,8 @@ writes both to a JSON record.
     python benchmarks/corpus_reanalyse.py --fits /tmp/c120/out --cases waterbottle_sky --seconds 120 \\
         --results /tmp/reanalysed [--set fitting.coarse.COARSER_LEVELS=0]
 
-``--set`` changes a module constant of the analysis for the run: the same estimates analysed with and without a
-part of it.
+``--set`` changes a module constant of the analysis for the run (one the code reads when it runs, not a default
+bound into a signature): the same estimates analysed with and without a part of it.
 """
 from __future__ import annotations
 

@@ -28,8 +28,10 @@ from .latents import ADAM_EPSILON, project_state
 from .regions import region_values
 from .step import ViewLoss, step_seeds
 
-#: Steps of the refit: a few dozen passes over the views are enough for a few values (each step one view).
-STEPS = 64
+#: Steps of the refit (each step one view). 64 left `piecewise`'s roughness regions 0.047 off where they started from
+#: a map that had walked (120 s, 2440 steps); 256 brought them to 0.004 on the very same estimates, and WaterBottle's
+#: metallic regions from 0.038 to 0.031, for about 30-50 s more analysis at that scale (docs/fitting.md).
+STEPS = 256
 #: The rate at the last step, as a share of the first.
 FINAL_RATE = 0.05
 
@@ -51,11 +53,13 @@ def _layout(candidate):
     return values, index.astype(np.uint32), shape
 
 
-def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps: int = STEPS,
+def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps: int | None = None,
           frozen: bool = True) -> dict:
     """{key: physical answer} refitted for every candidate in ``chosen`` {key: Candidate} of model "regions" or
-    "constant" on a map; the other keys keep their answers. Returns only the refitted keys. ``frozen``: the
-    steps' render and backward pass recorded once and replayed (``fitting.step.ViewLoss``, as the fit's own)."""
+    "constant" on a map; the other keys keep their answers. Returns only the refitted keys. ``steps``: default
+    ``STEPS``, read at the call (an ablation may change it). ``frozen``: the steps' render and backward pass
+    recorded once and replayed (``fitting.step.ViewLoss``, as the fit's own)."""
+    steps = STEPS if steps is None else int(steps)
     fitted = {fp.key: fp for fp in problem.fitted}
     targets = [k for k, c in chosen.items() if c.model in ("regions", "constant") and fitted[k].kind == "map"]
     if not targets or not problem.sensors:
