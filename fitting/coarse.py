@@ -73,10 +73,11 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
         variance = np.minimum(np.maximum(variance, floor), prior_var)
     values = np.clip(values, lo, hi)
     nearest = None  # a coarse texel of no island (a gutter) reads its nearest island texel, as the ladder's do
-    valued = np.bincount(parent[keep], minlength=n) > 0
-    if atlas is not None and valued.any():
-        nearest = nearest_texel(valued.reshape(coarse_shape))
-        values, variance = values[nearest], variance[nearest]
+    if atlas is not None:
+        valued = np.bincount(parent[keep], minlength=n) > 0
+        if valued.any():
+            nearest = nearest_texel(valued.reshape(coarse_shape))
+            values, variance = values[nearest], variance[nearest]
 
     def up(image):
         image = image.reshape(*coarse_shape, channels)

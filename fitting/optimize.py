@@ -423,7 +423,7 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
         except KeyboardInterrupt:
             status, message = _interrupted(run, folder)
         except Exception as error:  # noqa: BLE001  (a failure late in a run must not lose what it computed)
-            if "KeyboardInterrupt" in str(error):  # Dr.Jit re-raises a Ctrl-C inside its loops as a RuntimeError
+            if _wrapped_interrupt(error):
                 status, message = _interrupted(run, folder)
             else:
                 status, message = "failed", _failure(error, run, folder)
@@ -452,6 +452,11 @@ def _failure(error: BaseException, run: FitRun, folder) -> str:
     if folder:
         message += _log_traceback(folder, message)
     return message
+
+
+def _wrapped_interrupt(error: BaseException) -> bool:
+    """Dr.Jit re-raises a Ctrl-C inside its loops and recordings as a RuntimeError naming it."""
+    return "KeyboardInterrupt" in str(error)
 
 
 def _first_line(error: BaseException) -> str:
@@ -505,7 +510,7 @@ def _compile(run: FitRun, folder):
     except (KeyboardInterrupt, FitError):
         raise
     except Exception as error:  # noqa: BLE001  (turned into one line; the traceback goes to errors.log)
-        if "KeyboardInterrupt" in str(error):  # Dr.Jit re-raises a Ctrl-C inside its loops as a RuntimeError
+        if _wrapped_interrupt(error):
             raise KeyboardInterrupt from error
         message = (f"the first step failed while its kernels compiled ({type(error).__name__}: "
                    f"{_first_line(error)}); nothing was fitted")
