@@ -77,7 +77,7 @@ def compare(config, steps: int, tolerance: float, every: int) -> tuple[int | Non
     problem = Problem.build(config)
     s = config.fit
     loss_fn = losses.get(s.loss)
-    latents = Latents(problem.fitted, s.beta1, s.beta2)
+    latents = Latents(problem.fitted, s.beta1, s.beta2, s.detail_decay)
     for fp in problem.fitted:
         latents.set_physical(fp, problem.start_value(fp), 0)
     frozen = ViewLoss(problem, loss_fn, s.spp, frozen=True)

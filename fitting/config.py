@@ -192,6 +192,9 @@ class FitSettings:
     averaging: float = 0.95
     beta1: float = 0.8
     beta2: float = 0.99
+    #: Per step, a map's detail beyond its ladder's coarser level shrinks by the rate times this (fitting/latents.py
+    #: ``shrink_detail``, a decoupled decay in latent units): the texels the views do not pull stop walking. 0: off.
+    detail_decay: float = 0.3
     seed: int = 0
     checkpoint_every: int = 25
     #: Guards: factor on the rate after a non-finite step; consecutive skips before giving up;
@@ -467,6 +470,7 @@ def _check_fit(f: FitSettings, synthetic: bool, check: _Checker):
     check.number("fit.divergence_factor", f.divergence_factor, 1, lo_open=True,
                  what="a number > 1 (times the best loss)")
     check.number("fit.averaging", f.averaging, 0, 1, hi_open=True)
+    check.number("fit.detail_decay", f.detail_decay, 0, 20)
     # Adam divides by 1 - beta**t: beta = 1 would divide by zero.
     check.number("fit.beta1", f.beta1, 0, 1, hi_open=True)
     check.number("fit.beta2", f.beta2, 0, 1, lo_open=True, hi_open=True)

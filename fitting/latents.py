@@ -16,6 +16,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from .islands import parent_texels
 from .params import FittedParam
 from .resample import resize
 
@@ -38,8 +39,12 @@ def project_state(adam, key: str, mapping):
 class Latents:
     """Latents, their Adam state and averages, keyed by scene key; see the module docstring."""
 
-    def __init__(self, fitted: list[FittedParam], beta1: float, beta2: float):
+    def __init__(self, fitted: list[FittedParam], beta1: float, beta2: float, detail_decay: float = 0.0):
         self.fitted = {fp.key: fp for fp in fitted}
+        #: Per step, a map's detail beyond its ladder's coarser level shrinks by its rate times ``detail_decay``
+        #: (``shrink_detail``); 0: off.
+        self.detail_decay = float(detail_decay)
+        self._groups: dict = {}  # (key, level) -> (group index per latent element, elements per group)
         self.adam = dr.opt.Adam(lr=0.0, beta_1=beta1, beta_2=beta2, epsilon=ADAM_EPSILON)
         self.levels = {fp.key: 0 for fp in fitted}
         #: Steps taken at the current level (the average's warm-up), and the running average (None: none yet).
@@ -95,7 +100,70 @@ class Latents:
             self.adam.set_learning_rate({key: dr.opaque(mi.Float, float(rate))})
         self.adam.step()
         for key, fp in self.fitted.items():
+            if self.detail_decay > 0 and key in rates:
+                self.shrink_detail(fp, rates[key] * self.detail_decay)
             project_state(self.adam, key, fp.mapping)
+
+    def _detail_groups(self, fp: FittedParam):
+        """The texel of the ladder's next coarser level (within the texel's UV island) that each latent element
+        belongs to, as Dr.Jit indices, and each group's size; None at the ladder's first level. (Measured against
+        the detail beyond the ladder's *first* level on ``smooth``: worse, 0.077 / 0.082 against 0.060 / 0.076:
+        that also takes away the detail the views do support at the levels between.)"""
+        level = self.levels[fp.key]
+        if fp.kind != "map" or level == 0:
+            return None
+        cache = (fp.key, level)
+        if cache not in self._groups:
+            fine = fp.shape_at(level)
+            coarse = fp.shape_at(level - 1)
+            parent = parent_texels(fine[:2], coarse[:2])
+            if fp.islands is not None:  # a block never mixes islands (gutters, -1, are their own island)
+                labels = fp.islands.labels(fine[:2]).ravel().astype(np.int64) + 1
+                parent = parent * (int(labels.max()) + 1) + labels
+            _, group = np.unique(parent, return_inverse=True)
+            channels = int(fine[2]) if len(fine) > 2 else 1
+            index = (group[:, None] * channels + np.arange(channels)[None, :]).ravel()
+            counts = np.bincount(index).astype(np.float32)
+            self._groups[cache] = (mi.UInt32(index.astype(np.uint32)), mi.Float(counts), counts.size)
+        return self._groups[cache]
+
+    def detail(self, fp: FittedParam, flat):
+        """``flat`` (the latent's elements) minus the mean of its group (``_detail_groups``); None at the first
+        level or for a constant."""
+        groups = self._detail_groups(fp)
+        if groups is None:
+            return None
+        index, counts, size = groups
+        sums = dr.zeros(mi.Float, size)
+        dr.scatter_reduce(dr.ReduceOp.Add, sums, flat, index)
+        return flat - dr.gather(mi.Float, sums / counts, index)
+
+    def shrink_detail(self, fp: FittedParam, amount: float):
+        """After Adam's step: move each latent texel ``amount`` (the map's rate times ``detail_decay``) of the way
+        towards the mean of its texel of the ladder's next coarser level (``detail``): a decay of the map's
+        detail, decoupled from the gradient as AdamW's weight decay is, in latent units.
+
+        Why: Adam moves a texel by about its rate whatever its gradient's size, so a texel whose gradient is
+        noise walks, further the more steps there are (``smooth`` at 120 s: its roughness error fell to 0.041
+        by step 290 and rose to 0.090 by step 2500, the held-out loss flat: docs/fitting.md). The decay holds
+        such a texel near its coarse texel; against a gradient that pulls, a detail keeps about
+        ``1 / (1 + decay * s)`` of itself (``s`` the texel's one-step noise over its curvature, in latent units),
+        and never more than ``1 / decay`` latent units, Adam's own step being at most its rate
+        (tests/fitting/test_detail_decay.py). Measured against a penalty added to the gradient in units of its
+        noise (``sqrt(v - m²)`` from Adam's moments, meant to lift that cap): the same on ``smooth`` and
+        ``piecewise``, since with one view a step a texel's gradient noise grows with its pull (the steps whose
+        view misses it), which caps it again: docs/fitting.md."""
+        if fp.kind != "map" or amount <= 0 or fp.key not in self.adam.state:
+            return
+        value, promoted, lr, extra = self.adam.state[fp.key]
+        flat = dr.detach(value).array
+        detail = self.detail(fp, flat)
+        if detail is None:
+            return
+        k = dr.opaque(mi.Float, min(float(amount), 1.0))
+        shrunk = mi.TensorXf(flat - k * detail, value.shape)
+        dr.enable_grad(shrunk)
+        self.adam.state[fp.key] = (shrunk, promoted, lr, extra)
 
     def fold_average(self, decay: float):
         """Fold the current latents into their running averages (the decay ramps up from 0 at a level's start:

@@ -117,7 +117,8 @@ class FitRun:
 
     def __init__(self, problem: Problem, grad_hook=None):
         self.problem, self.settings = problem, problem.config.fit
-        self.latents = Latents(problem.fitted, self.settings.beta1, self.settings.beta2)
+        self.latents = Latents(problem.fitted, self.settings.beta1, self.settings.beta2,
+                               self.settings.detail_decay)
         self.state = FitState()
         self.loss_fn = losses.get(self.settings.loss)
         self.grad_hook = grad_hook
