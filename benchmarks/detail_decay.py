@@ -11,6 +11,12 @@ record and a chart (error against step, one panel per case and parameter).
         [--results docs/results/detail_decay.json]
 
 A record that exists is updated: runs of other (case, decay) pairs are kept, so the cases can be run apart.
+
+    python benchmarks/detail_decay.py --step-cost
+
+times the optimiser's step alone (``Latents.step``: Adam, the decay, the projection; ``dr.sync_thread()`` before
+each clock read) on maps of 64² x 1 and 128² x 3 at their ladder's second level, without and with the decay, in
+interleaved rounds (a shared machine's load hits both alike), and prints the medians.
 The step counts in the docs are those the 120-s corpus runs made (``docs/results/corpus.json``).
 """
 from __future__ import annotations
@@ -75,6 +81,45 @@ def run(name: str, steps: int, decay: float) -> dict:
             "lowest": {p: {"rmse": b[0], "step": b[1]} for p, b in best.items()}, "history": history}
 
 
+def step_cost(rounds: int = 7, steps: int = 200) -> dict:
+    """Median seconds per ``Latents.step`` without and with the decay (see the module docstring)."""
+    import numpy as np
+
+    import drjit as dr
+    import mitsuba as mi
+    from fitting.latents import Latents
+    from fitting.mappings import SigmoidMapping
+    from fitting.params import FittedParam
+    from materials.fittable import Fittable
+
+    out = {}
+    for size, channels in ((64, 1), (128, 3)):
+        fp = FittedParam(name="roughness", key="obj.bsdf.roughness.data", kind="map", channels=channels,
+                         value_type="tensor", declaration=Fittable(), mapping=SigmoidMapping(0.0, 1.0),
+                         full_shape=(size, size, channels), truth=None, levels=[size // 2, size])
+        runs = {}
+        for decay in (0.0, 0.3):
+            latents = Latents([fp], 0.8, 0.99, detail_decay=decay)
+            latents.set_physical(fp, np.full((size // 2, size // 2, channels), 0.5), 0)
+            latents.set_level(fp, 1)
+            runs[decay] = latents
+        grad = mi.TensorXf(np.random.default_rng(0).normal(scale=1e-6, size=(size, size, channels)).astype(np.float32))
+        times = {decay: [] for decay in runs}
+        for round_ in range(rounds + 1):
+            for decay, latents in runs.items():
+                dr.sync_thread()
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    dr.set_grad(latents.latent(fp.key), grad)
+                    latents.step({fp.key: 0.05})
+                    dr.eval(latents.latent(fp.key))  # each step run, as a fit's is before its next render
+                dr.sync_thread()
+                if round_:  # the first round compiles
+                    times[decay].append((time.perf_counter() - t0) / steps)
+        out[f"{size}x{size}x{channels}"] = {f"decay {d:g}": float(np.median(t)) for d, t in times.items()}
+    return out
+
+
 def chart(records: list, path: Path):
     import matplotlib
 
@@ -102,12 +147,18 @@ def chart(records: list, path: Path):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--cases", required=True, help="CASE:STEPS, comma-separated")
+    parser.add_argument("--cases", help="CASE:STEPS, comma-separated")
+    parser.add_argument("--step-cost", action="store_true", help="time the optimiser's step alone, and exit")
     parser.add_argument("--decays", default="0,1", help="fit.detail_decay values, comma-separated (default 0,1)")
     parser.add_argument("--results", default=str(RESULTS), help="the JSON record (a .png chart beside it)")
     args = parser.parse_args(argv)
     os.environ.setdefault("TQDM_DISABLE", "1")
-    cases = parse_cases(args.cases)
+    if args.step_cost:
+        for shape, seconds in step_cost().items():
+            print(f"{shape}: " + ", ".join(f"{name} {value * 1e3:.3f} ms" for name, value in seconds.items())
+                  + f" per step ({seconds['decay 0.3'] / seconds['decay 0'] :.2f}x)")
+        return 0
+    cases = parse_cases(args.cases or "")
     try:
         decays = [float(x) for x in args.decays.split(",") if x.strip()]
     except ValueError:
