@@ -13,7 +13,8 @@ The parts, each in its module:
 One step: pick the step's views (seeded by (seed, step), so a resumed fit
 draws the same ones), render them with the current physical values and
 backpropagate, skip the step if a gradient is not finite (the guard halves
-the rate and counts it), else take an Adam step at the scheduled rate and fold
+the rate and counts it), else take an Adam step at the scheduled rate (each map's detail beyond its
+ladder's coarser level then decaying a little: ``Latents.shrink_detail``) and fold
 the latents into their running averages. Every ``checkpoint_every`` steps the
 checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
