@@ -11,13 +11,13 @@ record and a chart (error against step, one panel per case and parameter).
         [--results docs/results/detail_decay.json]
 
 A record that exists is updated: runs of other (case, decay) pairs are kept, so the cases can be run apart.
+The step counts in the docs are those the 120-s corpus runs made (``docs/results/corpus.json``).
 
     python benchmarks/detail_decay.py --step-cost
 
 times the optimiser's step alone (``Latents.step``: Adam, the decay, the projection; ``dr.sync_thread()`` before
 each clock read) on maps of 64² x 1 and 128² x 3 at their ladder's second level, without and with the decay, in
 interleaved rounds (a shared machine's load hits both alike), and prints the medians.
-The step counts in the docs are those the 120-s corpus runs made (``docs/results/corpus.json``).
 """
 from __future__ import annotations
 
@@ -60,8 +60,9 @@ def run(name: str, steps: int, decay: float) -> dict:
     known = corpus_cases.cases()
     if name not in known:
         raise SystemExit(f"pbrfit: error: --cases: no case {name!r}; the cases are: {', '.join(known)}")
-    case = known[name]
-    case = case() if callable(case) else case
+    case = known[name]()
+    if case is None:
+        raise SystemExit(f"pbrfit: error: --cases: {name!r} needs a shared asset that is absent here")
     table = corpus.case_table(case, 0, steps)
     table["fit"]["detail_decay"] = float(decay)
     analyse = optimize.FitRun.analyse

@@ -30,10 +30,14 @@ def project_state(adam, key: str, mapping):
     (a sigmoid latent needs nothing)."""
     if mapping.name == "sigmoid":
         return
-    value, promoted, lr, extra = adam.state[key]
-    projected = mi.TensorXf(mapping.project(dr.detach(value)))
-    dr.enable_grad(projected)
-    adam.state[key] = (projected, promoted, lr, extra)
+    replace_value(adam, key, mi.TensorXf(mapping.project(dr.detach(adam.state[key][0]))))
+
+
+def replace_value(adam, key: str, value):
+    """Put a new value for ``adam``'s parameter ``key`` in its state, its moments and step count kept."""
+    _, promoted, lr, extra = adam.state[key]
+    dr.enable_grad(value)
+    adam.state[key] = (value, promoted, lr, extra)
 
 
 class Latents:
@@ -153,17 +157,15 @@ class Latents:
         noise (``sqrt(v - m²)`` from Adam's moments, meant to lift that cap): the same on ``smooth`` and
         ``piecewise``, since with one view a step a texel's gradient noise grows with its pull (the steps whose
         view misses it), which caps it again: docs/fitting.md."""
-        if fp.kind != "map" or amount <= 0 or fp.key not in self.adam.state:
+        if amount <= 0:
             return
-        value, promoted, lr, extra = self.adam.state[fp.key]
+        value = self.adam.state[fp.key][0]
         flat = dr.detach(value).array
-        detail = self.detail(fp, flat)
+        detail = self.detail(fp, flat)  # None at the first level and for a constant
         if detail is None:
             return
         k = dr.opaque(mi.Float, min(float(amount), 1.0))
-        shrunk = mi.TensorXf(flat - k * detail, value.shape)
-        dr.enable_grad(shrunk)
-        self.adam.state[fp.key] = (shrunk, promoted, lr, extra)
+        replace_value(self.adam, fp.key, mi.TensorXf(flat - k * detail, value.shape))
 
     def fold_average(self, decay: float):
         """Fold the current latents into their running averages (the decay ramps up from 0 at a level's start:
