@@ -55,7 +55,7 @@ def run(name: str, steps: int, decay: float) -> dict:
     """One fit of case ``name`` for ``steps`` steps with ``fit.detail_decay = decay``; its errors along the fit."""
     import corpus
     import corpus_cases
-    from fitting import config_from_dict, fit, optimize
+    from fitting import config_from_dict, fit
 
     known = corpus_cases.cases()
     if name not in known:
@@ -65,14 +65,10 @@ def run(name: str, steps: int, decay: float) -> dict:
         raise SystemExit(f"pbrfit: error: --cases: {name!r} needs a shared asset that is absent here")
     table = corpus.case_table(case, 0, steps)
     table["fit"]["detail_decay"] = float(decay)
-    analyse = optimize.FitRun.analyse
-    optimize.FitRun.analyse = lambda self: None  # the optimiser's map is what is measured
-    try:
-        t0 = time.perf_counter()
-        report = fit(config_from_dict(table), None).report
-        wall = time.perf_counter() - t0
-    finally:
-        optimize.FitRun.analyse = analyse
+    table["fit"]["analysis"] = False  # the optimiser's map is what is measured
+    t0 = time.perf_counter()
+    report = fit(config_from_dict(table), None).report
+    wall = time.perf_counter() - t0
     history = [[h["step"], {p: round(v, 4) for p, v in h["map_error"].items()}]
                for h in report["history"] if "map_error" in h]
     final = {param: entry.get("rmse_seen") for param, entry in report["params"].items()}

@@ -210,6 +210,10 @@ class FitSettings:
     #: Start the colour parameters from the targets (fitting/colour_start.py): a few majorise-minimise steps of
     #: the least squares in them, the others at their start. Measured on TwoSidedPlane's joint fit (docs/fitting.md).
     colour_start: bool = True
+    #: After the last step, every texel's uncertainty and the model choice (fitting/uncertainty.py, select.py).
+    #: false: the maps are the optimiser's estimates, with no uncertainty/ and no model chosen (the report warns);
+    #: a later ``--resume`` with it true analyses the finished fit (it may change on resume, as the budget may).
+    analysis: bool = True
     #: Show a progress bar.
     progress: bool = True
 
@@ -482,6 +486,7 @@ def _check_fit(f: FitSettings, synthetic: bool, check: _Checker):
         check.choice(f"fit.{name}", getattr(f, name), options)
     check.flag("fit.progress", f.progress)
     check.flag("fit.islands", f.islands)
+    check.flag("fit.analysis", f.analysis)
     check.flag("fit.colour_start", f.colour_start)
 
 

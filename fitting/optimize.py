@@ -26,7 +26,8 @@ each (a 40-s TwoSidedPlane fit spent 20 s in four such steps).
 
 After the last step, ``FitRun.analyse`` gives every texel an uncertainty (uncertainty.py) and keeps,
 per parameter, the simplest model the views support (select.py: the map, one constant, or the start);
-its time is reported apart (``analysis_seconds``), not charged to the budget.
+its time is reported apart (``analysis_seconds``), not charged to the budget. ``fit.analysis = false`` skips
+it (the report warns; a resume with it on analyses the finished fit).
 
 Guards: ``max_skipped`` non-finite steps in a row, or a running median of the
 relative loss (each view's loss over that view's first: ``FitState.relative_loss``)
@@ -75,6 +76,9 @@ METRICS_EVERY = 10
 FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
+#: The report's warning for a fit run with ``fit.analysis = false``: its maps carry no sigma and no model choice.
+ANALYSIS_OFF = ("analysis off (fit.analysis = false): the maps are the optimiser's estimates, with no uncertainty "
+                "and no model chosen; run again with --resume and fit.analysis = true to analyse them")
 
 
 @dataclass
@@ -104,9 +108,10 @@ def schedule(name: str, progress: float, final_fraction: float) -> float:
 
 
 def fingerprint(config: FitConfig) -> dict:
-    """The config as checked on resume: everything but the budget and the display may not change."""
+    """The config as checked on resume: everything but the budget, the display and whether the finished fit is
+    analysed may not change."""
     data = to_dict(config)
-    for name in ("iterations", "seconds", "progress", "checkpoint_every"):
+    for name in ("iterations", "seconds", "progress", "checkpoint_every", "analysis"):
         data["fit"].pop(name, None)
     from .outputs import strict_json
 
@@ -600,7 +605,9 @@ class _Writer:
 
     def finish(self, run: FitRun, status: str, message: str) -> dict:
         held_psnr = {}
-        if status != "interrupted":
+        if status != "interrupted" and not run.settings.analysis:
+            run.analysis_notes = [ANALYSIS_OFF]
+        elif status != "interrupted":
             try:
                 run.analyse()
             except Exception as error:  # noqa: BLE001  (the fit's own answer stands; say what is missing)

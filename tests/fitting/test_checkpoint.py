@@ -31,6 +31,26 @@ def test_the_checkpoint_is_one_file_and_resumes_to_the_uninterrupted_answer(tmp_
     assert np.max(np.abs(resumed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
 
 
+def test_a_fit_without_its_analysis_is_analysed_by_a_resume_as_if_it_had_run_straight(tmp_path):
+    # fit.analysis = false: the optimiser's maps, no sigma, no model, one warning saying so; the budget-like key
+    # may change on resume, and the finished fit's analysis is then the one an uninterrupted fit makes.
+    whole = fit(map_config(), tmp_path / "whole")
+    out = tmp_path / "out"
+    bare = fit(map_config(analysis=False), out)
+    entry = bare.report["params"]["roughness"]
+    assert "model" not in entry and "sigma_median" not in entry
+    assert not (out / "uncertainty").exists()
+    assert any("fit.analysis = false" in w for w in bare.report["warnings"])
+    analysed = fit(map_config(), out, resume=True)
+    assert analysed.report["iterations"] == whole.report["iterations"], "the resume made no further steps"
+    assert (out / "uncertainty" / "roughness.exr").exists()
+    mine, straight = analysed.report["params"]["roughness"], whole.report["params"]["roughness"]
+    assert mine["model"] == straight["model"]
+    for key in ("sigma_median", "calibration"):
+        assert mine[key] == pytest.approx(straight[key], rel=1e-3, abs=1e-6), key
+    assert np.max(np.abs(analysed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
+
+
 def _emissive_quad(folder):
     """A glTF quad whose roughness is a texture and which emits through a texture (as WaterBottle does)."""
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "scenes"))

@@ -319,6 +319,7 @@ BAD_VALUES = [
     # Adam divides by 1 - beta**t; a guard factor <= 1 stops every fit.
     ("fit", "beta1 = 1", r"fit.beta1 must be a number in \[0, 1\)"),
     ("fit", "detail_decay = -1", r"fit.detail_decay must be a number in \[0, 20\]"),
+    ("fit", 'analysis = "no"', r"fit.analysis must be true or false, got 'no'"),
     ("fit", "beta2 = 1", r"fit.beta2 must be a number in \(0, 1\)"),
     ("fit", "divergence_factor = 0.5", r"fit.divergence_factor must be a number > 1"),
     # Keys that the chosen mode would silently ignore.
