@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .islands import nearest_texel, parent_texels
-from .regions import RESOLVED_SIGMA
+from .regions import RESOLVED_SIGMA, floored_variance, texel_evidence
 from .resample import resize
 
 #: How many of the ladder's coarser levels are offered (the nearest first): each costs the judge one render of
@@ -49,11 +49,7 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     fine_shape, channels = answer.shape[:2], answer.shape[-1]
     coarse_shape = (int(shape[0]), int(shape[1]))
     n = coarse_shape[0] * coarse_shape[1]
-    a = answer.reshape(-1, channels)
-    s = np.maximum(np.asarray(sigma, np.float64).reshape(-1, channels), 1e-6)
-    w = 1.0 / s ** 2
-    prior_var = (hi - lo) ** 2 / 12.0
-    mean = (w * a).sum(axis=0) / w.sum(axis=0)
+    a, s, w, mean, prior_var = texel_evidence(answer, sigma, lo, hi)
 
     parent = parent_texels(fine_shape, coarse_shape)
     keep = np.ones(parent.shape, bool)
@@ -64,13 +60,11 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     def per_coarse(values):  # (N, C) fine values summed into their coarse texels -> (n, C)
         return np.stack([np.bincount(parent[keep], weights=values[keep, c], minlength=n) for c in range(channels)], -1)
 
+    # Disjoint blocks: the regions' weighted least squares (``fit_regions``) with a diagonal normal matrix.
     information = per_coarse(w)
     values = (per_coarse(w * a) + mean / prior_var) / (information + 1.0 / prior_var)
-    variance = 1.0 / (information + 1.0 / prior_var)
-    if whole_variance is not None:
-        share = information / np.maximum(w.sum(axis=0), 1e-300)
-        floor = np.ravel(whole_variance)[:channels] / np.maximum(share, 1e-12)
-        variance = np.minimum(np.maximum(variance, floor), prior_var)
+    variance = floored_variance(1.0 / (information + 1.0 / prior_var), information, w.sum(axis=0), whole_variance,
+                                prior_var)
     values = np.clip(values, lo, hi)
     nearest = None  # a coarse texel of no island (a gutter) reads its nearest island texel, as the ladder's do
     if atlas is not None:

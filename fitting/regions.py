@@ -212,6 +212,29 @@ def shares_of(labels: np.ndarray, count: int, shape) -> np.ndarray:
     return onehot.reshape(-1, count)
 
 
+def texel_evidence(answer, sigma, lo: float, hi: float):
+    """What a model of fewer values built from a fitted map starts from: the texels ``a`` (N, C), their sigma
+    ``s`` (N, C, floored), their information ``w = 1 / s²``, its weighted mean (C,) (the prior's centre and the
+    value of what no view sees) and the prior's variance, the range's spread squared."""
+    answer = np.asarray(answer, np.float64)
+    channels = answer.shape[-1]
+    a = answer.reshape(-1, channels)
+    s = np.maximum(np.asarray(sigma, np.float64).reshape(-1, channels), 1e-6)
+    w = 1.0 / s ** 2
+    return a, s, w, (w * a).sum(axis=0) / w.sum(axis=0), (hi - lo) ** 2 / 12.0
+
+
+def floored_variance(variance, information, total_information, whole_variance, prior_var: float):
+    """(R, C) variances of R values built from a map, each at least the variance of the parameter moved as a whole
+    (``whole_variance`` (C,), or None: no floor) over its share of the map's information (``information`` (R, C)
+    of ``total_information`` (C,)), and at most the prior's."""
+    if whole_variance is None:
+        return variance
+    share = information / np.maximum(total_information, 1e-300)
+    floor = np.ravel(whole_variance)[: variance.shape[1]] / np.maximum(share, 1e-12)
+    return np.minimum(np.maximum(variance, floor), prior_var)
+
+
 def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float, whole_variance=None) -> RegionModel:
     """Per-region constants of a map (see the module docstring): weighted least squares with a prior.
 
@@ -219,14 +242,9 @@ def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float, whole
     material's other parameters: ``fitting.uncertainty``). A region holding a share ``f`` of the map's information
     is at least that uncertain over ``f``: the least squares treat every texel as independent evidence, and a
     difference the other parameters absorb is common to all of them."""
-    answer = np.asarray(answer, np.float64)
-    shape = answer.shape
+    shape = np.shape(answer)
     channels = shape[-1]
-    a = answer.reshape(-1, channels)
-    s = np.maximum(np.asarray(sigma, np.float64).reshape(-1, channels), 1e-6)
-    w = 1.0 / s ** 2
-    prior_var = (hi - lo) ** 2 / 12.0
-    fallback = (w * a).sum(axis=0) / w.sum(axis=0)
+    a, s, w, fallback, prior_var = texel_evidence(answer, sigma, lo, hi)
     fallback_sigma = np.sqrt(1.0 / (w.sum(axis=0) + 1.0 / prior_var))
     F = shares_of(partition.labels, partition.count, shape)
     values = np.empty((partition.count, channels))
@@ -236,10 +254,7 @@ def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float, whole
         rhs = F.T @ (w[:, c] * a[:, c]) + fallback[c] / prior_var
         values[:, c] = np.linalg.solve(normal, rhs)
         variance[:, c] = np.diag(np.linalg.inv(normal))
-        if whole_variance is not None:
-            share = (F.T @ w[:, c]) / max(float(w[:, c].sum()), 1e-300)
-            floor = float(np.ravel(whole_variance)[c]) / np.maximum(share, 1e-12)
-            variance[:, c] = np.minimum(np.maximum(variance[:, c], floor), prior_var)
+    variance = floored_variance(variance, F.T @ w, w.sum(axis=0), whole_variance, prior_var)
     values = np.clip(values, lo, hi)
     region_sigma = region_sigmas(F, a, s, variance, lo, hi)
     return RegionModel(partition, values, region_sigma, F, fallback, fallback_sigma, variance)
@@ -292,4 +307,4 @@ def shared_map(model: RegionModel, answer, sigma, lo: float, hi: float) -> tuple
 
 
 __all__ = ["Partition", "RegionModel", "partitions", "colour_partition", "base_colour_texture", "fit_regions",
-           "shared_map", "region_sigmas", "region_values", "perceptual", "shares_of", "label_grid", "REGION_GRID", "COLOUR_COUNTS"]
+           "shared_map", "region_sigmas", "texel_evidence", "floored_variance", "region_values", "perceptual", "shares_of", "label_grid", "REGION_GRID", "COLOUR_COUNTS"]
