@@ -1,21 +1,28 @@
-"""Which texels miss in the corpus, and why: the error of each procedural case's fitted maps split by the
-texels' kind, from the folders that ``benchmarks/corpus.py`` wrote.
+"""Which texels miss in the corpus, and why: each fitted map's error and its calibration's misses, split by the
+texels' kind, from the folders that ``benchmarks/corpus.py --out DIR`` wrote.
 
-For every procedural case whose fit folder exists (``--out``, default ``benchmarks/out/corpus``), each
-fitted map (``maps/<param>.exr``) is compared with the case's truth at the metric grid (the finest fitted
-level, where ``coverage/<param>.exr`` counts the pixel hits) by ``fitting.metrics.map_rmse``, over:
+For every case whose fit folder exists, the case's problem is built again from its config and the targets the
+fit saved (no render: the truths, the coverage and the metric grid come from the scene, as in the fit), and
+each fitted map (``maps/<param>.exr``) with its sigma (``uncertainty/<param>.exr``) is compared with the truth on
+the metric grid, as the report measures them (``fitting.metrics.error_by_group``). Groups of seen texels:
 
-- the seen texels, the resolved ones (``metrics.resolved_mask``) and the seen but unresolved ones;
-- ``atlas``: texels next to an island's edge (within one metric texel of a gutter or another island),
-  island interiors, and seen texels whose centre lies in a gutter (the views' bilinear footprint reaches
-  them; their truth blends the island with the gutter's fill);
-- ``dark`` and ``piecewise``: each value of the truth (metal against dielectric regions);
-- ``fine_detail``: the answer against the truth's mean (what the views can see) as well as the truth;
-- ``uniform_sky``: how far the answer moved from the start (0.5).
+- ``resolved`` / ``seen_unresolved`` (``metrics.resolved_mask``), ``identifiable`` / ``unidentifiable`` (sigma at
+  most 5 % of the range or not), and ``hits_low`` / ``hits_mid`` / ``hits_high``: the thirds of the seen texels
+  by their pixel hits (a sphere's poles and rim, a surface seen edge-on, fall in the first);
+- where the material has a base-colour texture (its truth): ``colour_edge`` / ``colour_interior``, texels that
+  straddle two of its 16 Oklab clusters (``fitting.regions``) or lie inside one, the borders a region model draws;
+- metallic and metalness: ``metal`` / ``dielectric`` / ``between`` by the truth (at least 0.99, at most 0.01);
+- ``atlas``: ``island_edge`` (within one metric texel of a gutter or another island), ``island_interior``, and
+  ``gutter`` (seen texels whose centre lies in a gutter: the views' bilinear footprint reaches them);
+- ``fine_detail`` also scores the answer against the truth's mean (what the views can see), ``uniform_sky`` how
+  far the answer moved from the start.
 
-Prints one line per group and writes ``docs/results/corpus_analysis.json``.
+Each group gives its share of the seen texels, its RMSE, its mean error (a bias), ``z_rms`` (the errors over their
+sigma: 1 where the sigma is right), its share of the squared error, its calibration and its share of the
+calibration's misses. Prints one line per group; writes ``--results``/``--name``.
 
-    python benchmarks/corpus_analysis.py [--out benchmarks/out/corpus] [--results docs/results]
+    python benchmarks/corpus_analysis.py --out DIR/out [--cases atlas,smooth] [--results docs/results] \\
+        [--name corpus_analysis.json]
 """
 from __future__ import annotations
 
@@ -33,20 +40,17 @@ import numpy as np  # noqa: E402
 
 import corpus  # noqa: E402
 import corpus_cases  # noqa: E402
-from fitting.metrics import map_rmse, resolved_mask  # noqa: E402
+from fitting.metrics import error_by_group, resolved_mask  # noqa: E402
 from fitting.resample import resize  # noqa: E402
+from fitting.uncertainty import IDENTIFIABLE_SIGMA  # noqa: E402
 from scenes.images import read_image  # noqa: E402
 
-
-def _rmse(fitted, truth, coverage, mask) -> dict:
-    """As the fit's report measures it: the truth box-filtered to the metric grid first (``Problem``'s
-    ``truth_metric``), then ``map_rmse`` over ``mask``."""
-    mask = mask & (coverage > 0)
-    if not mask.any():
-        return {"rmse": None, "texels": 0}
-    truth = resize(np.asarray(truth, np.float64)[..., None], coverage.shape)
-    r = map_rmse(fitted, truth, coverage, coverage.shape, mask=mask)
-    return {"rmse": r["rmse"], "texels": r["texels"], "share_of_seen": float(mask.sum() / (coverage > 0).sum())}
+#: Base-colour clusters whose borders make the ``colour_edge`` group (the finer of ``regions.COLOUR_COUNTS``).
+COLOUR_CLUSTERS = 16
+#: The order groups are printed in.
+ORDER = ("seen", "resolved", "seen_unresolved", "identifiable", "unidentifiable", "hits_low", "hits_mid",
+         "hits_high", "colour_edge", "colour_interior", "metal", "dielectric", "between", "island_edge",
+         "island_interior", "gutter")
 
 
 def near_island_edge(islands: np.ndarray) -> np.ndarray:
@@ -59,74 +63,128 @@ def near_island_edge(islands: np.ndarray) -> np.ndarray:
     return edge & (islands >= 0)
 
 
-def groups(name: str, case: dict, pname: str, truth: np.ndarray, shape) -> dict:
-    """{group: (h, w) bool mask at the metric grid} beyond seen / resolved, for this case."""
-    out = {}
+def problem_of(name: str, folder: Path):
+    """(case, the case's problem with the targets its fit saved), or (None, None) when its asset is absent."""
+    from fitting import config_from_dict
+    from fitting.problem import Problem
+
+    case = corpus_cases.cases()[name]()
+    if case is None:
+        return None, None
+    config = config_from_dict(corpus.case_table(case, 120.0))
+    targets = [read_image(folder / "targets" / f"view_{i:03d}.exr", "linear") for i in range(config.target.views)]
+    held = [read_image(folder / "targets" / f"held_{i:03d}.exr", "linear") for i in range(config.target.held_out)]
+    return case, Problem.build(config, cached_targets=(targets, held))
+
+
+def texel_groups(name: str, case: dict, problem, fp, sigma: np.ndarray) -> dict:
+    """{group: (h, w) bool on the metric grid} for this case and parameter (see the module docstring)."""
+    from fitting.regions import base_colour_texture, colour_partition, label_grid, shares_of
+
+    coverage = np.asarray(fp.metric_coverage, np.float64)
+    seen = coverage > 0
+    resolved = resolved_mask(coverage)
+    identifiable = sigma <= IDENTIFIABLE_SIGMA * (fp.mapping.hi - fp.mapping.lo)
+    out = {"seen": seen, "resolved": resolved, "seen_unresolved": seen & ~resolved,
+           "identifiable": identifiable, "unidentifiable": ~identifiable}
+    low, high = np.quantile(coverage[seen], [1 / 3, 2 / 3])
+    out.update(hits_low=seen & (coverage <= low), hits_mid=seen & (coverage > low) & (coverage <= high),
+               hits_high=seen & (coverage > high))
+    base = base_colour_texture(problem, fp, {})  # the scene's own texture: the truth, before the fit's start
+    if base is not None:
+        grid = label_grid(fp.full_shape)
+        partition = colour_partition(resize(base, grid) if base.shape[:2] != grid else base, COLOUR_CLUSTERS)
+        if partition is not None:
+            shares = shares_of(partition.labels, partition.count, fp.metric_shape).max(axis=1)
+            inside = shares.reshape(fp.metric_shape) >= 0.999
+            out.update(colour_edge=~inside, colour_interior=inside)
+    if fp.name in ("metallic", "metalness"):
+        truth = fp.truth_metric.max(axis=-1)
+        out.update(metal=truth >= 0.99, dielectric=truth <= 0.01, between=(truth > 0.01) & (truth < 0.99))
     if name == "atlas":
-        islands = case["truth"]["atlas"].island_map(shape[0])
+        islands = case["truth"]["atlas"].island_map(fp.metric_shape[0])
         edge = near_island_edge(islands)
         out.update(island_edge=edge, island_interior=(islands >= 0) & ~edge, gutter=islands < 0)
-    if name in ("dark", "piecewise") and pname == "metallic":
-        metric_truth = resize(truth[..., None], shape)[..., 0]
-        out.update(metal=metric_truth > 0.99, dielectric=metric_truth < 0.01)
     return out
 
 
-def analyse_param(name, case, pname, folder: Path) -> dict | None:
-    truth = case["truth"].get(pname)
-    map_file, cover_file = folder / "maps" / f"{pname}.exr", folder / "coverage" / f"{pname}.exr"
-    if truth is None or not map_file.exists() or not cover_file.exists():
+def analyse_param(name: str, case: dict, problem, fp, folder: Path) -> dict | None:
+    """The split of one fitted map (see the module docstring), or None without a truth or the fit's files."""
+    from fitting.outputs import file_name
+
+    base = file_name(fp.name)
+    map_file, sigma_file = folder / "maps" / f"{base}.exr", folder / "uncertainty" / f"{base}.exr"
+    if fp.truth_metric is None or fp.metric_shape is None or not map_file.exists() or not sigma_file.exists():
         return None
-    truth = np.asarray(truth, np.float64)
-    truth = truth[..., 0] if truth.ndim == 3 else truth
-    fitted = read_image(map_file)[..., 0].astype(np.float64)
-    coverage = read_image(cover_file)[..., 0].astype(np.float64)
-    seen = coverage > 0
-    resolved = resolved_mask(coverage)
-    result = {"seen": _rmse(fitted, truth, coverage, seen), "resolved": _rmse(fitted, truth, coverage, resolved),
-              "seen_unresolved": _rmse(fitted, truth, coverage, seen & ~resolved)}
-    for group, mask in groups(name, case, pname, truth, coverage.shape).items():
-        result[group] = _rmse(fitted, truth, coverage, mask)
-    metric_truth = resize(truth[..., None], coverage.shape)[..., 0]
-    metric_fit = resize(fitted[..., None], coverage.shape)[..., 0]
-    result["mean_bias_seen"] = float((metric_fit - metric_truth)[seen].mean())
+    # On the metric grid as the report reads it (``Problem.map_errors``: resampled to the grid of the truth's box average).
+    fitted = resize(read_image(map_file).astype(np.float64)[..., : fp.channels], tuple(fp.metric_shape))
+    sigma = read_image(sigma_file).astype(np.float64)[..., : fp.channels]
+    sigma = np.sqrt(np.maximum(resize(sigma * sigma, tuple(fp.metric_shape)), 0.0)).max(axis=-1)
+    truth = np.asarray(fp.truth_metric, np.float64)
+    seen = np.asarray(fp.metric_coverage) > 0
+    groups = texel_groups(name, case, problem, fp, sigma)
+    result = error_by_group(fitted, truth, sigma, seen, groups, fp.offset_invariant)
+    if fp.offset_invariant:  # a height: in units of the truth's seen relief, as the report gives it
+        span = float(np.ptp(truth[seen])) or 1.0
+        for entry in result.values():
+            if "rmse" in entry:
+                entry["rmse"] /= span
     if name == "fine_detail":  # what the views can see: the stripes' mean
-        mean = np.full_like(truth, truth.mean())
-        result["against_truth_mean"] = _rmse(fitted, mean, coverage, seen)
+        mean = np.full_like(truth, float(np.mean(case["truth"]["roughness"])))
+        result["against_truth_mean"] = error_by_group(fitted, mean, sigma, seen, {"seen": seen})["seen"]
     if name == "uniform_sky":
-        result["moved_from_start"] = float(np.sqrt(np.mean((metric_fit[seen] - 0.5) ** 2)))
-        result["start_rmse"] = _rmse(np.full_like(truth, 0.5), truth, coverage, seen)
+        result["moved_from_start"] = float(np.sqrt(np.mean((fitted[seen] - 0.5) ** 2)))
+    report = json.loads((folder / "report.json").read_text())["params"].get(fp.name, {})
+    result["report"] = {key: report.get(key) for key in ("rmse_seen", "calibration", "model", "identifiable_fraction")}
     return result
+
+
+def line(case_param: str, result: dict) -> str:
+    parts = []
+    for group in ORDER + ("against_truth_mean",):
+        value = result.get(group)
+        if not value or not value.get("texels"):
+            continue
+        share = f" {100 * value['share_of_seen']:.0f}% of seen," if group not in ("seen", "against_truth_mean") else ""
+        parts.append(f"{group}:{share} rmse {value['rmse']:.3f} ({100 * value['share_of_squared_error']:.0f}% of "
+                     f"sq. err.), bias {value['mean_error']:+.3f}, z {value['z_rms']:.1f}, calib "
+                     f"{100 * value['calibration']:.0f}% ({100 * value['share_of_misses']:.0f}% of misses)")
+    if "moved_from_start" in result:
+        parts.append(f"moved from start {result['moved_from_start']:.3f}")
+    return f"{case_param}:\n    " + "\n    ".join(parts)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", default=str(corpus.OUT))
+    parser.add_argument("--out", default=str(corpus.OUT), help="the fits' folders (one per case)")
+    parser.add_argument("--cases", help="comma-separated case names (default: every case with a folder)")
     parser.add_argument("--results", default=str(corpus.RESULTS))
+    parser.add_argument("--name", default="corpus_analysis.json", help="the record's file name in --results")
     args = parser.parse_args(argv)
-    analysis = {}
-    for name, build in corpus_cases.PROCEDURAL.items():
-        folder = Path(args.out) / name
-        if not folder.is_dir():
-            continue
-        case = build()
-        for pname in case["config"]["fit"]["params"]:
-            result = analyse_param(name, case, pname, folder)
-            if result is None:
-                continue
-            analysis[f"{name}: {pname}"] = result
-            parts = []
-            for group, value in result.items():
-                if isinstance(value, dict) and value.get("rmse") is not None:
-                    share = f" ({100 * value['share_of_seen']:.0f}%)" if "share_of_seen" in value else ""
-                    parts.append(f"{group} {value['rmse']:.3f}{share}")
-                elif isinstance(value, float):
-                    parts.append(f"{group} {value:+.3f}")
-            print(f"{name}: {pname}: " + "; ".join(parts))
+    known = corpus_cases.cases()
+    names = [n.strip() for n in args.cases.split(",")] if args.cases else list(known)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise SystemExit(f"pbrfit: error: --cases: no case {unknown[0]!r}; the cases are: {', '.join(known)}")
     results = Path(args.results)
+    record = results / args.name
+    analysis = json.loads(record.read_text()) if record.exists() and args.cases else {}
+    for name in names:
+        folder = Path(args.out) / name
+        if not (folder / "report.json").is_file():
+            continue
+        case, problem = problem_of(name, folder)
+        if problem is None:
+            print(f"{name}: skipped, its asset is absent here")
+            continue
+        for fp in problem.fitted:
+            result = analyse_param(name, case, problem, fp, folder)
+            if result is not None:
+                analysis[f"{name}: {fp.name}"] = result
+                print(line(f"{name}: {fp.name}", result), flush=True)
     results.mkdir(parents=True, exist_ok=True)
-    (results / "corpus_analysis.json").write_text(json.dumps(analysis, indent=1))
-    print(f"wrote {results / 'corpus_analysis.json'}")
+    record.write_text(json.dumps(analysis, indent=1))
+    print(f"wrote {record}")
     return 0
 
 

@@ -88,6 +88,44 @@ def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bo
             "texels": int(mask.sum())}
 
 
+def error_by_group(fitted, truth, sigma, seen, groups: dict, offset_invariant: bool = False) -> dict:
+    """Where a map's error and its calibration's misses lie: per group of texels, its share of the seen texels,
+    its RMSE, its mean error (fit minus truth: a bias), ``z_rms`` (the errors over their sigma, root mean square:
+    1 where the sigma is right for Gaussian errors, above where it claims too much), its share of the squared
+    error, its calibration (texels within 2 sigma of the truth) and its share of the misses.
+
+    ``fitted``, ``truth``, ``sigma``: (h, w, C) or (h, w) on one grid (the metric grid; a texel misses when its
+    largest channel error is beyond 2 sigma, as the report's calibration takes it); ``seen`` (h, w) bool;
+    ``groups`` {name: (h, w) bool}, each taken within the seen texels (they may overlap). ``offset_invariant``:
+    both maps lose their seen mean first (a height). A group of no seen texel reads ``texels: 0`` only."""
+    def channels(a):
+        a = np.asarray(a, np.float64)
+        return a[..., None] if a.ndim == 2 else a
+
+    f, t, s = channels(fitted), channels(truth), channels(sigma).max(axis=-1)
+    seen = np.asarray(seen, bool)
+    if offset_invariant and seen.any():
+        f, t = f - f[seen].mean(axis=0), t - t[seen].mean(axis=0)
+    squared = ((f - t) ** 2).mean(axis=-1)
+    miss = np.abs(f - t).max(axis=-1) > 2.0 * s
+    mean_error = (f - t).mean(axis=-1)
+    z_squared = squared / np.maximum(s, 1e-12) ** 2
+    total_squared, total_misses, count = float(squared[seen].sum()), int(miss[seen].sum()), int(seen.sum())
+    out = {}
+    for name, mask in groups.items():
+        mask = np.asarray(mask, bool) & seen
+        n = int(mask.sum())
+        if n == 0:
+            out[name] = {"texels": 0}
+            continue
+        out[name] = {"texels": n, "share_of_seen": n / count, "rmse": float(np.sqrt(squared[mask].mean())),
+                     "mean_error": float(mean_error[mask].mean()), "z_rms": float(np.sqrt(z_squared[mask].mean())),
+                     "share_of_squared_error": float(squared[mask].sum() / total_squared) if total_squared else 0.0,
+                     "calibration": float(1.0 - miss[mask].mean()),
+                     "share_of_misses": float(miss[mask].sum() / total_misses) if total_misses else 0.0}
+    return out
+
+
 def psnr(image, target, peak: float | None = None) -> float:
     """PSNR in dB of ``image`` against ``target`` (peak: the target's 99.5th percentile, HDR-safe)."""
     image = np.asarray(image, np.float64)
@@ -98,4 +136,4 @@ def psnr(image, target, peak: float | None = None) -> float:
     return float("inf") if mse == 0 else float(10 * np.log10(peak * peak / mse))
 
 
-__all__ = ["seen_mask", "resolved_mask", "map_rmse", "psnr"]
+__all__ = ["seen_mask", "resolved_mask", "map_rmse", "error_by_group", "psnr"]

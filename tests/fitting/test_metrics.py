@@ -1,8 +1,8 @@
-"""Metrics over seen texels, offset-invariant heights, PSNR."""
+"""Metrics over seen texels, offset-invariant heights, the error and calibration by group of texels, PSNR."""
 import numpy as np
 
 import materials  # noqa: F401
-from fitting.metrics import map_rmse, psnr
+from fitting.metrics import error_by_group, map_rmse, psnr
 
 
 def test_map_rmse_counts_only_seen_texels(rng):
@@ -54,3 +54,27 @@ def test_resolved_texels_exclude_sparse_single_hits():
     fitted[:, 6:] = 1.0
     assert map_rmse(fitted, truth, coverage, mask=mask)["rmse"] < 1e-12
     assert map_rmse(fitted, truth, coverage)["rmse"] > 0.3
+
+
+def test_the_error_and_the_calibrations_misses_are_found_in_the_group_that_holds_them():
+    truth = np.zeros((8, 8, 1))
+    fitted = truth.copy()
+    fitted[:2] = 0.3  # wrong in the top quarter only, and there well outside its 2 sigma of 0.1
+    sigma = np.full((8, 8), 0.05)
+    seen = np.ones((8, 8), bool)
+    seen[:, 7] = False  # an unseen column counts nowhere
+    top = np.zeros((8, 8), bool)
+    top[:2] = True
+    split = error_by_group(fitted, truth, sigma, seen, {"top": top, "rest": ~top, "none": np.zeros((8, 8), bool)})
+    assert split["top"]["texels"] == 14 and split["top"]["share_of_seen"] == 14 / 56
+    assert abs(split["top"]["rmse"] - 0.3) < 1e-12
+    assert split["top"]["share_of_squared_error"] == 1.0 and split["top"]["share_of_misses"] == 1.0
+    assert split["top"]["calibration"] == 0.0 and split["rest"]["calibration"] == 1.0
+    assert split["rest"]["rmse"] == 0.0 and split["rest"]["share_of_misses"] == 0.0
+    assert split["none"] == {"texels": 0}
+    assert abs(split["top"]["mean_error"] - 0.3) < 1e-12 and abs(split["top"]["z_rms"] - 6.0) < 1e-9
+    # A channel's error counts at its largest, as the report's calibration takes it; an offset is removed for a height.
+    two = np.concatenate([truth, truth + 0.3], axis=-1)
+    assert error_by_group(two, np.zeros((8, 8, 2)), sigma, seen, {"all": seen})["all"]["calibration"] == 0.0
+    shifted = error_by_group(truth + 0.3, truth, sigma, seen, {"all": seen}, offset_invariant=True)
+    assert shifted["all"]["rmse"] < 1e-12 and shifted["all"]["calibration"] == 1.0
