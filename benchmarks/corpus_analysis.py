@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import sys
 from pathlib import Path
 
@@ -168,7 +170,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"pbrfit: error: --cases: no case {unknown[0]!r}; the cases are: {', '.join(known)}")
     results = Path(args.results)
     record = results / args.name
-    analysis = json.loads(record.read_text()) if record.exists() and args.cases else {}
+    earlier = json.loads(record.read_text()) if record.exists() and args.cases else {}
+    analysis = earlier.get("maps", {}) if "maps" in earlier else {}
+    commands = earlier.get("commands", []) + [" ".join(["python", "benchmarks/corpus_analysis.py", *(argv or sys.argv[1:])])]
     for name in names:
         folder = Path(args.out) / name
         if not (folder / "report.json").is_file():
@@ -183,7 +187,10 @@ def main(argv=None) -> int:
                 analysis[f"{name}: {fp.name}"] = result
                 print(line(f"{name}: {fp.name}", result), flush=True)
     results.mkdir(parents=True, exist_ok=True)
-    record.write_text(json.dumps(analysis, indent=1))
+    # A record updated by several runs (one per folder of fits) keeps each run's command.
+    record.write_text(json.dumps({"benchmark": "corpus_analysis", "commands": commands,
+                                  "machine": f"{platform.machine()}, {os.cpu_count()} cores", "maps": analysis},
+                                 indent=1))
     print(f"wrote {record}")
     return 0
 
