@@ -73,7 +73,13 @@ def problem_of(name: str, folder: Path):
     case = corpus_cases.cases()[name]()
     if case is None:
         return None, None
-    config = config_from_dict(corpus.case_table(case, 120.0))
+    config = config_from_dict(corpus.case_table(case, 120.0))  # any budget: it does not change the problem
+    names = [f"view_{i:03d}.exr" for i in range(config.target.views)] + \
+            [f"held_{i:03d}.exr" for i in range(config.target.held_out)]
+    missing = [n for n in names if not (folder / "targets" / n).is_file()]
+    if missing:
+        raise SystemExit(f"pbrfit: error: {folder / 'targets' / missing[0]}: missing; the fit's saved targets are "
+                         "needed to rebuild its problem")
     targets = [read_image(folder / "targets" / f"view_{i:03d}.exr", "linear") for i in range(config.target.views)]
     held = [read_image(folder / "targets" / f"held_{i:03d}.exr", "linear") for i in range(config.target.held_out)]
     return case, Problem.build(config, cached_targets=(targets, held))
