@@ -177,7 +177,7 @@ def main(argv=None) -> int:
     results = Path(args.results)
     record = results / args.name
     earlier = json.loads(record.read_text()) if record.exists() and args.cases else {}
-    analysis = earlier.get("maps", {}) if "maps" in earlier else {}
+    analysis = earlier.get("maps", {})
     commands = earlier.get("commands", []) + [" ".join(["python", "benchmarks/corpus_analysis.py", *(argv or sys.argv[1:])])]
     for name in names:
         folder = Path(args.out) / name

@@ -605,15 +605,16 @@ class _Writer:
 
     def finish(self, run: FitRun, status: str, message: str) -> dict:
         held_psnr = {}
-        if status != "interrupted" and not run.settings.analysis:
-            run.analysis_notes = [ANALYSIS_OFF]
-        elif status != "interrupted":
-            try:
-                run.analyse()
-            except Exception as error:  # noqa: BLE001  (the fit's own answer stands; say what is missing)
-                run.final = None
-                run.analysis_error = f"the uncertainty and model selection failed ({type(error).__name__}: " \
-                                     f"{' '.join(str(error).split())[:200]}); the maps are the fit's estimates"
+        if status != "interrupted":
+            if not run.settings.analysis:
+                run.analysis_notes = [ANALYSIS_OFF]
+            else:
+                try:
+                    run.analyse()
+                except Exception as error:  # noqa: BLE001  (the fit's own answer stands; say what is missing)
+                    run.final = None
+                    run.analysis_error = f"the uncertainty and model selection failed ({type(error).__name__}: " \
+                                         f"{' '.join(str(error).split())[:200]}); the maps are the fit's estimates"
             run.problem.put_physical(run.answers())
             spp = max(4, min(run.problem.config.target.spp, 32))
             for i, sensor in enumerate(run.problem.held_sensors):

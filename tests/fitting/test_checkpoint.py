@@ -41,6 +41,8 @@ def test_a_fit_without_its_analysis_is_analysed_by_a_resume_as_if_it_had_run_str
     assert "model" not in entry and "sigma_median" not in entry
     assert not (out / "uncertainty").exists()
     assert any("fit.analysis = false" in w for w in bare.report["warnings"])
+    # Only the analysis is skipped: the held-out views are still scored and the side-by-side renders written.
+    assert bare.report["held_out_psnr"] and (out / "renders" / "view_00.png").exists()
     analysed = fit(map_config(), out, resume=True)
     assert analysed.report["iterations"] == whole.report["iterations"], "the resume made no further steps"
     assert (out / "uncertainty" / "roughness.exr").exists()
