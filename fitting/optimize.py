@@ -615,6 +615,8 @@ class _Writer:
                     run.final = None
                     run.analysis_error = f"the uncertainty and model selection failed ({type(error).__name__}: " \
                                          f"{' '.join(str(error).split())[:200]}); the maps are the fit's estimates"
+                    if self.folder:  # a failure here is the code's, not the user's: keep where it happened
+                        run.analysis_error += _log_traceback(self.folder, run.analysis_error)
             run.problem.put_physical(run.answers())
             spp = max(4, min(run.problem.config.target.spp, 32))
             for i, sensor in enumerate(run.problem.held_sensors):

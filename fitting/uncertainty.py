@@ -19,6 +19,16 @@ each probe is differentiated twice with independent adjoint seeds and the
 derivative. ``s²`` is the mean squared residual of the answer on the fitted
 views (so a model that cannot explain the images widens every sigma).
 
+The noise is not the same in every pixel: a highlight's Monte Carlo noise is many times a diffuse pixel's, and
+the background (the environment seen directly, matched exactly) has none, yet it counts in the mean ``s²``. The
+fit minimises an unweighted squared error, and that answer's variance is the sandwich
+``sum_p J_p² s_p² / (sum_p J_p²)²``, which is ``s² / sum_p J_p²`` only where every pixel is as noisy as the mean.
+So each pixel's ``s_p²`` is estimated too (``pixel_noise``: the residuals' mean square less the renders' own
+spread, over 4 x 4 tiles), a third adjoint of every probe carries ``s_p² z``, and its product with the first two
+gives ``sum_p J_p² s_p²``; the texel's information is divided by the ratio (``heteroscedastic_factor``), and a
+parameter's as a whole likewise from its forward-mode tangents. Measured on the corpus's fits, their estimates
+held fixed: docs/fitting.md, "Each pixel's own noise".
+
 Between parameters of one material the curvature is not diagonal: a metal whose base colour absorbs the
 difference can render like a dielectric, and a texel's metallic is then pinned only *given* its base colour.
 The same probes give the cross terms: on a common grid (the coarsest of the material's maps, at most
@@ -90,6 +100,18 @@ AMBIGUOUS_WARNING = 0.1
 NEIGHBOUR_POOL = 1
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
 IDENTIFIABLE_SIGMA = 0.05
+#: The noise is taken pixel by pixel (the sandwich variance of the least-squares answer, see
+#: ``heteroscedastic_factor``); False: one noise variance for every pixel (the Laplace approximation alone).
+HETEROSCEDASTIC = True
+#: Pixels per side of the tiles over which each pixel's residual variance is averaged (one pixel's estimate, from
+#: three renders, is too noisy to weight with).
+NOISE_TILE = 4
+#: The range of the factor by which a texel's own pixels' noise scales its variance against the mean pixel's (a
+#: ratio of two sums of probe products, noisy where few pixels see the texel). Never below 1: the mean pixel's
+#: noise already leaves out the answer's own error beyond the curvature (identifiable texels 2.4-8.9 sigma off on
+#: the rows that miss their calibration), and where the quieter pixels narrowed a sigma the calibration fell
+#: (``dark`` 1.0 -> 0.89, measured on the same estimates; with the floor, 1.0).
+NOISE_FACTOR_RANGE = (1.0, 25.0)
 
 
 @dataclass
@@ -103,6 +125,7 @@ class Uncertainty:
     correlation: dict = None  # key -> array like the answer: rho, each texel's correlation with its 2 x 2 tile
     whole_inflation: dict = None  # key -> (C,): the factor on the variance of the parameter moved as a whole
     notes: list = None  # lines for the report's warnings: what the analysis could not do as designed, and why
+    noise_factor: dict = None  # key -> array like the answer: its pixels' noise against the mean pixel's (>0)
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -226,17 +249,56 @@ def inflation_from_blocks(blocks: np.ndarray, prior: np.ndarray) -> np.ndarray:
     return np.clip(factor, 1.0, JOINT_INFLATION)
 
 
+def pixel_noise(residuals: list, tile: int = NOISE_TILE) -> np.ndarray:
+    """(H, W, C): each pixel's variance of the target about the answer's expected render, from ``residuals``
+    (render - target, two or more independent renders of one view): their mean square less their own spread
+    (the renders' noise), averaged over ``tile`` x ``tile`` pixels and floored at zero. Unbiased before the
+    floor: the mean square is the squared difference plus the render variance, which the spread estimates."""
+    r = np.stack([np.asarray(x, np.float64) for x in residuals])
+    excess = np.mean(r * r, axis=0) - np.var(r, axis=0, ddof=1)
+    h, w = excess.shape[:2]
+    hh, ww = -(-h // tile) * tile, -(-w // tile) * tile
+    padded = np.zeros((hh, ww, excess.shape[2]))
+    padded[:h, :w] = excess
+    counts = np.zeros((hh, ww, 1))
+    counts[:h, :w] = 1.0
+    sums = padded.reshape(hh // tile, tile, ww // tile, tile, -1).sum(axis=(1, 3))
+    n = counts.reshape(hh // tile, tile, ww // tile, tile, 1).sum(axis=(1, 3))
+    mean = np.maximum(sums / np.maximum(n, 1.0), 0.0)
+    return np.repeat(np.repeat(mean, tile, axis=0), tile, axis=1)[:h, :w]
+
+
+def heteroscedastic_factor(weighted: np.ndarray, curvature: np.ndarray, noise: float) -> np.ndarray:
+    """Each texel's ``sum_p J_p² s_p² / (sum_p J_p² · s²)``: the noise of the pixels that see it (``s_p²``,
+    ``pixel_noise``) against the mean pixel's (``s²``), weighted by how much each pixel sees it. The fit minimises
+    an unweighted squared error, whose answer's variance is ``sum_p J_p² s_p² / (sum_p J_p²)²`` (the sandwich),
+    not ``s² / sum_p J_p²``: where a texel is seen through pixels noisier than the mean (a highlight's Monte
+    Carlo noise, the texel that decides it), the Laplace approximation alone understates its sigma. Both sums
+    are pooled over the texel's 3 x 3 neighbourhood (each is a sum of a few probe products) and the ratio is
+    kept in ``NOISE_FACTOR_RANGE`` (it only ever widens); 1 where the curvature is not positive."""
+    shape = np.shape(weighted)
+    grid = (*shape[:2], -1) if len(shape) >= 2 else (1, 1, -1)  # a constant: one cell
+    a = np.asarray(weighted, np.float64).reshape(grid)
+    b = np.maximum(np.asarray(curvature, np.float64), 0.0).reshape(grid)
+    pa, pb = _pooled(a, NEIGHBOUR_POOL), _pooled(b, NEIGHBOUR_POOL)
+    lo, hi = NOISE_FACTOR_RANGE
+    ratio = np.where(pb > 0, pa / np.maximum(pb * max(noise, 1e-300), 1e-300), 1.0)
+    return np.clip(ratio, lo, hi).reshape(shape)
+
+
 def _widths(problem, leaves) -> dict:
     return {fp.key: int(leaves[fp.key].shape[1]) for fp in problem.fitted
             if fp.kind == "map" and isinstance(leaves[fp.key], mi.TensorXf)}
 
 
-def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvature_c, gradient_c):
+def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvature_c, gradient_c, noise_image=None,
+                         weighted_c=None):
     """Forward-mode derivatives of one view for each parameter moved as a whole, channel by channel: the tangent
     images of two independent renders give ``sum_p J_p²`` (their product) and, with two independent residuals,
     two estimates of the gradient ``sum_p r_p J_p`` (exact directions, no random probes: measured, the probes
     left a scalar's curvature negative in 2 of 6 seeds, which read as "no evidence"). Raises
-    ``fitting.forward.ForwardModeRefused`` where Dr.Jit refuses such a render."""
+    ``fitting.forward.ForwardModeRefused`` where Dr.Jit refuses such a render. ``noise_image`` (H, W, C): each
+    pixel's noise variance (``pixel_noise``); with it, ``sum_p J_p² s_p²`` goes into ``weighted_c``."""
     for fp in problem.fitted:
         leaf = leaves[fp.key]
         for c in range(fp.channels):
@@ -260,6 +322,8 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
                 tangents.append(tangent_image(problem, [(fresh, tangent)], sensor, spp, s))
             problem.put(leaves, _widths(problem, leaves))
             curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
+            if noise_image is not None:
+                weighted_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1] * noise_image))
             for half in range(2):
                 gradient_c[fp.key][half, c] += float(np.sum(residuals[half] * tangents[half]))
 
@@ -307,6 +371,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Each parameter moved as a whole from the random probes: used only where Dr.Jit refuses the exact
     # forward-mode directions (``fitting.forward``), with the reason in ``Uncertainty.notes``.
     probed_c = {key: np.zeros(channels[key]) for key in shapes}
+    # sum_p J_p² s_p², each pixel's own noise (``heteroscedastic_factor``): per texel and per parameter as a whole.
+    weighted = {key: np.zeros(shape) for key, shape in shapes.items()}
+    weighted_c = {key: np.zeros(channels[key]) for key in shapes}
     refused = None
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
@@ -327,35 +394,42 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # The evaluation's own render noise is in those residuals but not in the targets' relation to the
         # answer: take it out (half the mean squared difference of two independent renders).
         render_noise += 0.5 * float(np.sum((renders[0] - renders[1]) ** 2)) * GRADIENT_ESTIMATES
+        noise_image = pixel_noise(renders) if HETEROSCEDASTIC else None
         if refused is None:
             try:
-                _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c)
+                _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c,
+                                     noise_image, weighted_c)
             except ForwardModeRefused as error:
                 refused = str(error)
                 problem.put(leaves, _widths(problem, leaves))
         for k in range(probes):
             z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
             grads = []
-            for half in range(2):  # two independent adjoint estimates of J^T z
+            # Two independent adjoint estimates of J^T z and, with each pixel's noise, a third of J^T (s² z): the
+            # product of the first two estimates sum_p J_p², of either with the third sum_p J_p² s_p² (z² = 1).
+            probe_images = [z, z] + ([z * mi.TensorXf(noise_image.astype(np.float32))] if HETEROSCEDASTIC else [])
+            for half, probe in enumerate(probe_images):
                 s = 1000 + 97 * v + 13 * k
                 image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s,
                                   seed_grad=s + 500_000 + half)
-                dr.backward(dr.sum((image * z).array))
+                dr.backward(dr.sum((image * probe).array))
                 grads.append({fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted})
                 for leaf in leaves.values():
                     dr.clear_grad(leaf)
             for key in curvature:
                 curvature[key] += grads[0][key] * grads[1][key] / probes
+                if HETEROSCEDASTIC:
+                    weighted[key] += 0.5 * (grads[0][key] + grads[1][key]) * grads[2][key] / probes
             for key in tiles:
                 tiles[key] += tile_sums(grads[0][key]) * tile_sums(grads[1][key]) / probes
             for fp in problem.fitted:  # the probes' estimate of the same, should forward mode be refused
                 probed_c[fp.key] += (_whole_sums(grads[0][fp.key], fp.channels) *
                                      _whole_sums(grads[1][fp.key], fp.channels) / probes)
             for keys, chans, block in wholes:
-                a, b = (np.concatenate([_whole_sums(g[key], c) for key, c in zip(keys, chans)]) for g in grads)
+                a, b = (np.concatenate([_whole_sums(g[key], c) for key, c in zip(keys, chans)]) for g in grads[:2])
                 block += 0.5 * (np.outer(a, b) + np.outer(b, a)) / probes
             for group, grid, block in joint:
-                a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads)
+                a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads[:2])
                 block += 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / probes
     notes = []
     if refused is not None:
@@ -368,7 +442,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
-    inflation, correlation = {}, {}
+    inflation, correlation, noise_factor = {}, {}, {}
     for group, grid, block in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
         prior = np.concatenate([np.full(fp.channels, 12.0 / (fp.mapping.hi - fp.mapping.lo) ** 2 *
@@ -395,7 +469,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         rho = 0.0
         if fp.key in tiles:
             rho = correlation[fp.key] = neighbour_correlation(tiles[fp.key], jtj)
-        posterior = tile_marginal_variance(jtj / noise, rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
+        # The noise of the texel's own pixels (``heteroscedastic_factor``): the information is the curvature over it.
+        factor = heteroscedastic_factor(weighted[fp.key], jtj, noise) if HETEROSCEDASTIC else 1.0
+        if HETEROSCEDASTIC:
+            noise_factor[fp.key] = factor
+        posterior = tile_marginal_variance(jtj / (noise * factor), rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
@@ -408,6 +486,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
         sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
         jtj_c = np.maximum(curvature_c[fp.key], 0.0)
+        factor_c = 1.0
+        if HETEROSCEDASTIC and refused is None:
+            lo, hi = NOISE_FACTOR_RANGE
+            factor_c = np.where(jtj_c > 0, np.clip(weighted_c[fp.key] / np.maximum(jtj_c * noise, 1e-300), lo, hi),
+                                1.0)
         step2_c = np.maximum(gradient_c[fp.key][0] * gradient_c[fp.key][1], 0.0) / np.maximum(jtj_c, 1e-30) ** 2
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
@@ -415,13 +498,13 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # Coupled: as a whole, the parameter trades against its material's others (a grey metal for a dielectric
         # whose colour absorbs the difference) as its texels do cell by cell.
         coupled_c = whole_inflation.get(fp.key, 1.0)
-        constant[fp.key] = np.sqrt(np.minimum(coupled_c / (jtj_c / noise + 12.0 / span ** 2) +
+        constant[fp.key] = np.sqrt(np.minimum(coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2) +
                                               np.maximum(step2_c, wander_c), span ** 2 / 12.0))
-        information[fp.key] = np.sqrt(1.0 / (jtj_c / noise + 12.0 / span ** 2))
+        information[fp.key] = np.sqrt(1.0 / (jtj_c / (noise * factor_c) + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes)
+                       whole_inflation, notes, noise_factor)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:

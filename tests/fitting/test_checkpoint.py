@@ -53,6 +53,24 @@ def test_a_fit_without_its_analysis_is_analysed_by_a_resume_as_if_it_had_run_str
     assert np.max(np.abs(analysed.maps["roughness"] - whole.maps["roughness"])) < 1e-3
 
 
+def test_an_analysis_that_fails_keeps_the_fits_maps_and_logs_where_it_failed(tmp_path, monkeypatch):
+    # A bug in the uncertainty must cost the sigma, not the fit: the maps are written, the report says in one line
+    # what is missing and where the traceback is.
+    import fitting.optimize
+
+    def broken(*args, **kwargs):
+        raise ValueError("a bug in the analysis")
+
+    monkeypatch.setattr(fitting.optimize, "texel_uncertainty", broken)
+    out = tmp_path / "out"
+    result = fit(map_config(), out)
+    assert result.status == "completed"
+    line = next(w for w in result.report["warnings"] if "model selection failed" in w)
+    assert "a bug in the analysis" in line and str(out / "errors.log") in line
+    assert "Traceback" in (out / "errors.log").read_text()
+    assert (out / "maps" / "roughness.exr").exists() and not (out / "uncertainty").exists()
+
+
 def _emissive_quad(folder):
     """A glTF quad whose roughness is a texture and which emits through a texture (as WaterBottle does)."""
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "scenes"))

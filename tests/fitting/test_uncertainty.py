@@ -179,9 +179,11 @@ def test_texels_finer_than_the_views_read_their_tiles_correlation_and_a_wide_sig
         seen = np.isfinite(found.sigma[fp.key]) & (found.sigma[fp.key] < 0.28)
         rho[n] = float(np.median(found.correlation[fp.key][seen]))
         sigma[n] = float(np.median(found.sigma[fp.key][seen]))
-    # Measured (seeds fixed): rho 0.47 against 0.00, sigma 0.26 (of the prior's 0.29) against 0.11.
+    # Measured (seeds fixed): rho 0.47 against 0.00, sigma 0.25 (of the prior's 0.29) against 0.16 (0.11 with one
+    # noise for every pixel: the residuals at this start lie on the sphere, not on the background).
     assert rho[64] > 0.3 and rho[4] < 0.1, rho
-    assert sigma[64] > 2 * sigma[4], sigma
+    prior = 1.0 / np.sqrt(12.0)
+    assert sigma[64] > 0.8 * prior and sigma[4] < 0.6 * prior, sigma
 
 
 def test_a_constant_that_trades_against_its_materials_map_is_widened_by_their_whole_block():
@@ -205,3 +207,44 @@ def test_a_constant_that_trades_against_its_materials_map_is_widened_by_their_wh
     assert 1.0 <= factor <= 25.0 and set(found.whole_inflation) == {fp.key for fp in problem.fitted}, factor
     assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(factor) * found.constant_information[
         metallic.key][0], 1.0 / np.sqrt(12.0))
+
+
+def test_pixel_noise_recovers_a_variance_that_changes_across_the_image():
+    """Three renders' residuals about a fixed difference ``d``: the estimate is ``d²`` plus the target's
+    variance, without the renders' own noise, tile by tile (a bright half four times as noisy as a dark one)."""
+    from fitting.uncertainty import pixel_noise
+
+    rng = np.random.default_rng(3)
+    h, w = 32, 48
+    target_sd = np.where(np.arange(w)[None, :, None] < w // 2, 0.1, 0.2) * np.ones((h, w, 3))
+    target_noise = rng.normal(0.0, 1.0, (h, w, 3)) * target_sd
+    difference = 0.05
+    residuals = [difference - target_noise + rng.normal(0.0, 0.3, (h, w, 3)) for _ in range(3)]
+    got = pixel_noise(residuals, tile=8)
+    assert got.shape == (h, w, 3) and np.all(got >= 0)
+    dark, bright = got[:, : w // 2].mean(), got[:, w // 2:].mean()
+    # Expected d² + sd²: 0.0125 and 0.0425; the renders' variance (0.09) taken out.
+    assert dark == pytest.approx(0.0125, rel=0.3) and bright == pytest.approx(0.0425, rel=0.2), (dark, bright)
+
+
+def test_heteroscedastic_factor_is_the_noise_a_texel_sees_against_the_mean_pixels():
+    """A texel seen only through pixels of twice the mean noise variance gets a factor of 2; one seen through
+    quiet pixels keeps 1 (the floor: the factor only widens); a texel nothing sees keeps 1; never above the cap."""
+    from fitting.uncertainty import NOISE_FACTOR_RANGE, heteroscedastic_factor
+
+    curvature = np.ones((6, 6, 1))
+    noise = 0.01
+    factor = heteroscedastic_factor(curvature * 2 * noise, curvature, noise)
+    np.testing.assert_allclose(factor, 2.0)
+    lo, hi = NOISE_FACTOR_RANGE
+    factor = heteroscedastic_factor(curvature * 0.5 * noise, curvature, noise)
+    np.testing.assert_allclose(factor, max(0.5, lo))
+    # A border between noisy and quiet pixels: pooled over 3 x 3, the factor steps within one texel of it.
+    weighted = curvature * noise * np.where(np.arange(6)[None, :, None] < 3, 4.0, 1.0)
+    factor = heteroscedastic_factor(weighted, curvature, noise)
+    np.testing.assert_allclose(factor[:, 0], 4.0)
+    np.testing.assert_allclose(factor[1:-1, 2], 3.0)  # two of its three columns noisy
+    np.testing.assert_allclose(factor[:, 5], 1.0)
+    assert np.all(heteroscedastic_factor(np.zeros((6, 6, 1)), np.zeros((6, 6, 1)), noise) == 1.0)
+    np.testing.assert_allclose(heteroscedastic_factor(curvature * 1e3 * noise, curvature, noise), hi)
+    np.testing.assert_allclose(heteroscedastic_factor(-curvature * noise, curvature, noise), lo)
