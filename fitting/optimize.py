@@ -134,6 +134,7 @@ class FitRun:
         self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
+        self.noise_factor = {}  # key -> its pixels' noise against the mean pixel's, by information (uncertainty.py)
         self.analysis_error = None
         self.analysis_notes = []
         #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
@@ -209,6 +210,7 @@ class FitRun:
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
         self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
+        self.noise_factor = dict(found.information_noise_factor or {})
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or [])
@@ -367,6 +369,8 @@ class FitRun:
                     entry["coupling_inflation_median"] = self.inflation[fp.key]
                 if fp.key in self.correlation:
                     entry["neighbour_correlation_median"] = self.correlation[fp.key]
+                if fp.key in self.noise_factor:
+                    entry["noise_factor"] = self.noise_factor[fp.key]
                 warning = warning_for(fp, entry)
                 if warning:
                     warnings.append(warning)

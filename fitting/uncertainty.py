@@ -20,8 +20,8 @@ derivative. ``s²`` is the mean squared residual of the answer on the fitted
 views (so a model that cannot explain the images widens every sigma).
 
 The noise is not the same in every pixel: a highlight's Monte Carlo noise is many times a diffuse pixel's, and
-the background (the environment seen directly, matched exactly) has none, yet it counts in the mean ``s²``. The
-fit minimises an unweighted squared error, and that answer's variance is the sandwich
+the background (the environment seen directly, drawn alike by the fit and its target) has little, yet it counts
+in the mean ``s²``. The fit minimises an unweighted squared error, and that answer's variance is the sandwich
 ``sum_p J_p² s_p² / (sum_p J_p²)²``, which is ``s² / sum_p J_p²`` only where every pixel is as noisy as the mean.
 So each pixel's ``s_p²`` is estimated too (``pixel_noise``: the residuals' mean square less the renders' own
 spread, over 4 x 4 tiles), a third adjoint of every probe carries ``s_p² z``, and its product with the first two
@@ -125,7 +125,10 @@ class Uncertainty:
     correlation: dict = None  # key -> array like the answer: rho, each texel's correlation with its 2 x 2 tile
     whole_inflation: dict = None  # key -> (C,): the factor on the variance of the parameter moved as a whole
     notes: list = None  # lines for the report's warnings: what the analysis could not do as designed, and why
-    noise_factor: dict = None  # key -> array like the answer: its pixels' noise against the mean pixel's (>0)
+    noise_factor: dict = None  # key -> array like the answer: its pixels' noise against the mean pixel's (>= 1)
+    #: key -> float: the same for the whole parameter, each pixel weighted by how much it sees of it
+    #: (``sum J² s_p² / (sum J² · s²)`` over every texel; unclipped)
+    information_noise_factor: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -442,7 +445,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
-    inflation, correlation, noise_factor = {}, {}, {}
+    inflation, correlation, noise_factor, overall = {}, {}, {}, {}
     for group, grid, block in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
         prior = np.concatenate([np.full(fp.channels, 12.0 / (fp.mapping.hi - fp.mapping.lo) ** 2 *
@@ -473,6 +476,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         factor = heteroscedastic_factor(weighted[fp.key], jtj, noise) if HETEROSCEDASTIC else 1.0
         if HETEROSCEDASTIC:
             noise_factor[fp.key] = factor
+            if float(np.sum(jtj)) > 0:
+                overall[fp.key] = float(np.sum(weighted[fp.key]) / (np.sum(jtj) * noise))
         posterior = tile_marginal_variance(jtj / (noise * factor), rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
@@ -504,7 +509,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor)
+                       whole_inflation, notes, noise_factor, overall)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:

@@ -80,6 +80,9 @@ def test_a_detailed_maps_sigma_is_calibrated_on_its_seen_texels():
     assert p["model"] == "map"
     assert p["calibration"] >= 0.75, p
     assert 0 < p["identifiable_fraction"] <= 1 and p["rmse_identifiable"] <= p["rmse_seen"] + 1e-9
+    # The pixels that see the map are noisier than the mean pixel of the views (measured: 2.5 times, weighted by
+    # how much of the map each sees): the sigma takes their noise, not the mean's.
+    assert p["noise_factor"] > 1.5, p
 
 
 def test_a_height_map_is_judged_as_a_map_or_held_never_as_a_constant():
