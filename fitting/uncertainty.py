@@ -197,15 +197,15 @@ def cell_sums(gradient: np.ndarray, grid) -> np.ndarray:
     return (resize(g, grid) * factor).reshape(grid[0] * grid[1], -1)
 
 
-def tile_sums(values: np.ndarray) -> np.ndarray:
-    """(ceil(H/2), ceil(W/2), C): a map's values (H, W, C) summed over its 2 x 2 tiles (an odd edge's last row
-    or column is a tile of its own)."""
+def tile_sums(values: np.ndarray, tile: int = 2) -> np.ndarray:
+    """(ceil(H/tile), ceil(W/tile), C): a map's values (H, W, C) summed over its ``tile`` x ``tile`` tiles (an edge
+    that does not fill a tile is a smaller tile of its own)."""
     v = np.asarray(values, np.float64)
     v = v.reshape(*v.shape[:2], -1)
     h, w = v.shape[:2]
-    padded = np.zeros((h + h % 2, w + w % 2, v.shape[2]))
+    padded = np.zeros((-(-h // tile) * tile, -(-w // tile) * tile, v.shape[2]))
     padded[:h, :w] = v
-    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2, -1).sum(axis=(1, 3))
+    return padded.reshape(padded.shape[0] // tile, tile, padded.shape[1] // tile, tile, -1).sum(axis=(1, 3))
 
 
 def _pooled(values: np.ndarray, k: int) -> np.ndarray:
@@ -260,14 +260,7 @@ def pixel_noise(residuals: list, tile: int = NOISE_TILE) -> np.ndarray:
     r = np.stack([np.asarray(x, np.float64) for x in residuals])
     excess = np.mean(r * r, axis=0) - np.var(r, axis=0, ddof=1)
     h, w = excess.shape[:2]
-    hh, ww = -(-h // tile) * tile, -(-w // tile) * tile
-    padded = np.zeros((hh, ww, excess.shape[2]))
-    padded[:h, :w] = excess
-    counts = np.zeros((hh, ww, 1))
-    counts[:h, :w] = 1.0
-    sums = padded.reshape(hh // tile, tile, ww // tile, tile, -1).sum(axis=(1, 3))
-    n = counts.reshape(hh // tile, tile, ww // tile, tile, 1).sum(axis=(1, 3))
-    mean = np.maximum(sums / np.maximum(n, 1.0), 0.0)
+    mean = np.maximum(tile_sums(excess, tile) / tile_sums(np.ones((h, w, 1)), tile), 0.0)
     return np.repeat(np.repeat(mean, tile, axis=0), tile, axis=1)[:h, :w]
 
 
