@@ -210,7 +210,7 @@ class FitRun:
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
         self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
-        self.noise_factor = dict(found.information_noise_factor or {})
+        self.noise_factor = dict(found.noise_factor or {})
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or [])

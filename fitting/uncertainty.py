@@ -125,10 +125,9 @@ class Uncertainty:
     correlation: dict = None  # key -> array like the answer: rho, each texel's correlation with its 2 x 2 tile
     whole_inflation: dict = None  # key -> (C,): the factor on the variance of the parameter moved as a whole
     notes: list = None  # lines for the report's warnings: what the analysis could not do as designed, and why
-    noise_factor: dict = None  # key -> array like the answer: its pixels' noise against the mean pixel's (>= 1)
-    #: key -> float: the same for the whole parameter, each pixel weighted by how much it sees of it
-    #: (``sum J² s_p² / (sum J² · s²)`` over every texel; unclipped)
-    information_noise_factor: dict = None
+    #: key -> float: the noise of the pixels that see the parameter against the mean pixel's, each pixel weighted by
+    #: how much it sees of it (``sum J² s_p² / (sum J² · s²)`` over every texel; unclipped; ``heteroscedastic_factor``)
+    noise_factor: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -391,6 +390,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # answer: take it out (half the mean squared difference of two independent renders).
         render_noise += 0.5 * float(np.sum((renders[0] - renders[1]) ** 2)) * GRADIENT_ESTIMATES
         noise_image = pixel_noise(renders) if HETEROSCEDASTIC else None
+        noise_tensor = mi.TensorXf(noise_image.astype(np.float32)) if HETEROSCEDASTIC else None
         if refused is None:
             try:
                 _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c,
@@ -403,7 +403,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             grads = []
             # Two independent adjoint estimates of J^T z and, with each pixel's noise, a third of J^T (s² z): the
             # product of the first two estimates sum_p J_p², of either with the third sum_p J_p² s_p² (z² = 1).
-            probe_images = [z, z] + ([z * mi.TensorXf(noise_image.astype(np.float32))] if HETEROSCEDASTIC else [])
+            probe_images = [z, z] + ([z * noise_tensor] if HETEROSCEDASTIC else [])
             for half, probe in enumerate(probe_images):
                 s = 1000 + 97 * v + 13 * k
                 image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s,
@@ -438,7 +438,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # Floored at a tenth of the raw value: never claim a noiseless fit from a noisy difference.
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
-    inflation, correlation, noise_factor, overall = {}, {}, {}, {}
+    inflation, correlation, noise_factor = {}, {}, {}
     for group, grid, block in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
         prior = np.concatenate([np.full(fp.channels, 12.0 / (fp.mapping.hi - fp.mapping.lo) ** 2 *
@@ -466,11 +466,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if fp.key in tiles:
             rho = correlation[fp.key] = neighbour_correlation(tiles[fp.key], jtj)
         # The noise of the texel's own pixels (``heteroscedastic_factor``): the information is the curvature over it.
-        factor = heteroscedastic_factor(weighted[fp.key], jtj, noise) if HETEROSCEDASTIC else 1.0
+        factor = 1.0
         if HETEROSCEDASTIC:
-            noise_factor[fp.key] = factor
+            factor = heteroscedastic_factor(weighted[fp.key], jtj, noise)
             if float(np.sum(jtj)) > 0:
-                overall[fp.key] = float(np.sum(weighted[fp.key]) / (np.sum(jtj) * noise))
+                noise_factor[fp.key] = float(np.sum(weighted[fp.key]) / (np.sum(jtj) * noise))
         posterior = tile_marginal_variance(jtj / (noise * factor), rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
@@ -485,10 +485,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
         jtj_c = np.maximum(curvature_c[fp.key], 0.0)
         factor_c = 1.0
-        if HETEROSCEDASTIC and refused is None:
-            lo, hi = NOISE_FACTOR_RANGE
-            factor_c = np.where(jtj_c > 0, np.clip(weighted_c[fp.key] / np.maximum(jtj_c * noise, 1e-300), lo, hi),
-                                1.0)
+        if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
+            factor_c = heteroscedastic_factor(weighted_c[fp.key], jtj_c, noise)
         step2_c = np.maximum(gradient_c[fp.key][0] * gradient_c[fp.key][1], 0.0) / np.maximum(jtj_c, 1e-30) ** 2
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
@@ -502,7 +500,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor, overall)
+                       whole_inflation, notes, noise_factor)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:
