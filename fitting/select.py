@@ -43,6 +43,7 @@ from .flips import try_flips
 from .refine import refit
 from .regions import fit_regions, partitions, region_sigmas, region_values, shared_map
 from .resample import resize
+from .uncertainty import tile_sums
 
 #: Pixels per side of the tiles whose sums give the standard error of a difference (``HeldOutJudge``).
 TILE = 8
@@ -112,13 +113,8 @@ class HeldOutJudge:
         a map changes a patch of pixels together), so a per-pixel spread would understate it."""
         sums, count = [], 0
         for qa, qb in zip(a, b):
-            d = (qa - qb).sum(axis=-1)
-            h, w = d.shape
             count += qa.size
-            hh, ww = -(-h // tile) * tile, -(-w // tile) * tile
-            padded = np.zeros((hh, ww))
-            padded[:h, :w] = d
-            sums.append(padded.reshape(hh // tile, tile, ww // tile, tile).sum(axis=(1, 3)).ravel())
+            sums.append(tile_sums((qa - qb).sum(axis=-1)[..., None], tile).ravel())
         sums = np.concatenate(sums)
         if sums.size < 2:
             return 0.0
