@@ -14,6 +14,8 @@ the metric grid, as the report measures them (``fitting.metrics.error_by_group``
 - metallic and metalness: ``metal`` / ``dielectric`` / ``between`` by the truth (at least 0.99, at most 0.01);
 - ``atlas``: ``island_edge`` (within one metric texel of a gutter or another island), ``island_interior``, and
   ``gutter`` (seen texels whose centre lies in a gutter: the views' bilinear footprint reaches them);
+- beside a fitted metallic with a truth: ``metallic_right`` / ``metallic_wrong``, where that map is within 0.25
+  of its truth or not (the flips' second basin);
 - ``fine_detail`` also scores the answer against the truth's mean (what the views can see), ``uniform_sky`` how
   far the answer moved from the start.
 
@@ -52,7 +54,9 @@ COLOUR_CLUSTERS = 16
 #: The order groups are printed in.
 ORDER = ("seen", "resolved", "seen_unresolved", "identifiable", "unidentifiable", "hits_low", "hits_mid",
          "hits_high", "colour_edge", "colour_interior", "metal", "dielectric", "between", "island_edge",
-         "island_interior", "gutter")
+         "island_interior", "gutter", "metallic_right", "metallic_wrong")
+#: A texel's fitted metallic counts as *wrong* (the other basin: a metal for a dielectric) this far from its truth.
+METALLIC_WRONG = 0.25
 
 
 def near_island_edge(islands: np.ndarray) -> np.ndarray:
@@ -116,6 +120,26 @@ def texel_groups(name: str, case: dict, problem, fp, sigma: np.ndarray) -> dict:
     return out
 
 
+def metallic_basin(problem, fp, folder: Path) -> dict:
+    """``metallic_right`` / ``metallic_wrong`` on ``fp``'s metric grid: where the fitted metallic of the same
+    material is within ``METALLIC_WRONG`` of its truth or not (a map's misses in the flips' second basin or
+    outside it); empty for the metallic map itself, or where no metallic with a truth was fitted beside it."""
+    from fitting.outputs import file_name
+    from fitting.params import material_of
+
+    metallic = next((other for other in problem.fitted if other.name == "metallic" and other is not fp
+                     and material_of(other.key) == material_of(fp.key)), None)
+    path = None if metallic is None else folder / "maps" / f"{file_name(metallic.name)}.exr"
+    if metallic is None or metallic.truth is None or fp.metric_shape is None or not path.exists():
+        return {}
+    grid = tuple(fp.metric_shape)
+    fitted = resize(read_image(path).astype(np.float64)[..., :1], grid)[..., 0]
+    truth = resize(np.asarray(metallic.truth, np.float64).reshape(*np.shape(metallic.truth)[:2], -1)[..., :1],
+                   grid)[..., 0]
+    wrong = np.abs(fitted - truth) > METALLIC_WRONG
+    return {"metallic_right": ~wrong, "metallic_wrong": wrong}
+
+
 def analyse_param(name: str, case: dict, problem, fp, folder: Path) -> dict | None:
     """The split of one fitted map (see the module docstring), or None without a truth or the fit's files."""
     from fitting.outputs import file_name
@@ -131,6 +155,7 @@ def analyse_param(name: str, case: dict, problem, fp, folder: Path) -> dict | No
     truth = np.asarray(fp.truth_metric, np.float64)
     seen = np.asarray(fp.metric_coverage) > 0
     groups = texel_groups(name, case, problem, fp, sigma)
+    groups.update(metallic_basin(problem, fp, folder))
     result = error_by_group(fitted, truth, sigma, seen, groups, fp.offset_invariant)
     if fp.offset_invariant:  # a height: in units of the truth's seen relief, as the report gives it
         span = float(np.ptp(truth[seen])) or 1.0

@@ -35,8 +35,11 @@ The same probes give the cross terms: on a common grid (the coarsest of the mate
 ``JOINT_GRID`` a side), each probe's gradients of all the material's maps, summed into its cells, form a vector
 ``g`` per cell, and ``E[g gᵀ]`` (again the product of two independent estimates) is the cell's block of the
 Gauss-Newton matrix. A parameter's marginal variance in that block over its variance given the others,
-``[H⁻¹]_aa · H_aa >= 1``, widens its texels' sigma (``JOINT_INFLATION`` caps one cell's factor: a block this
-few probes estimate is noisy). Measured on WaterBottle with its base colour unknown (docs/fitting.md): factors
+``[H⁻¹]_aa · H_aa >= 1``, widens its texels' sigma (``JOINT_INFLATION`` caps one cell's factor). A block this
+few probes estimate is noisy, and that factor of a noisy block is biased upwards (noise off the diagonal reads as
+coupling), so each cell's block is the mean of its 3 x 3 cells' and its off-diagonal terms are kept in the share
+that stands out of their own noise (``significant_block``; measured on the corpus's fits in docs/fitting.md, "The
+coupling's own noise"). Measured on WaterBottle with its base colour unknown (docs/fitting.md): factors
 2.7 / 5.9 / 6.6 for roughness / metallic / base colour, the base colour's calibration 0.54 -> 0.95; but a
 metallic flipped into the other basin (metal for dielectric) stays confidently wrong: a local curvature cannot
 see another minimum.
@@ -96,6 +99,11 @@ COUPLING_WARNING = 4.0
 #: A metallic map whose regions where a metal and a dielectric render alike (``fitting.flips``) cover this share of
 #: it gets a warning line.
 AMBIGUOUS_WARNING = 0.1
+#: The coupling blocks pooled over neighbouring cells and their off-diagonal terms kept by their significance
+#: (``significant_block``); False: each cell's block as its probes estimate it.
+SIGNIFICANT_COUPLING = True
+#: Cells pooled on each side of a coupling block ((2k+1)² cells; ``significant_block``).
+COUPLING_POOL = 1
 #: Tiles (2 x 2 texels) pooled on each side when estimating a map's neighbour correlation: (2k+1)² tiles.
 NEIGHBOUR_POOL = 1
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
@@ -251,6 +259,32 @@ def inflation_from_blocks(blocks: np.ndarray, prior: np.ndarray) -> np.ndarray:
     return np.clip(factor, 1.0, JOINT_INFLATION)
 
 
+def significant_block(blocks: np.ndarray, squares: np.ndarray, samples: int, grid) -> np.ndarray:
+    """(N, D, D): the cells' coupling blocks (sums of ``samples`` probe products each, ``squares`` the sums of
+    their squares; N = h * w cells of ``grid``), each the mean of its (2k+1)² neighbourhood's (``COUPLING_POOL``)
+    and its off-diagonal terms kept in the share their estimate stands out of its noise, ``max(0, 1 - se² / b²)``.
+    Why: an estimated block is noisy, and ``[H⁻¹]_aa · H_aa`` of a noisy block is biased upwards (noise in the
+    off-diagonal terms reads as coupling, an eigenvalue pushed below zero as a valley); simulated with Gaussian
+    probes, uncoupled parameters whose probes' noise is 3x their signal got the cap (25) from 32 products, 1.15
+    pooled and kept by their significance, and a true factor of 5.3 came out 4.9-5.0 where the noise was at most
+    the signal (tests/fitting/test_uncertainty.py). The diagonal is unbiased and kept."""
+    if not SIGNIFICANT_COUPLING:
+        return blocks
+    n, d = blocks.shape[0], blocks.shape[1]
+    shape = (int(grid[0]), int(grid[1]), d * d)
+    count = _pooled(np.ones((*shape[:2], 1)), COUPLING_POOL)
+    pooled = _pooled(blocks.reshape(shape), COUPLING_POOL)
+    pooled_squares = _pooled(squares.reshape(shape), COUPLING_POOL)
+    total = samples * count
+    # The sums' variance from their own products' spread (each product an independent term of the sum).
+    variance = np.maximum(pooled_squares - pooled * pooled / total, 0.0) * total / np.maximum(total - 1, 1)
+    mean, se2 = pooled / count, variance / (count * count)
+    keep = np.clip(1.0 - se2 / np.maximum(mean * mean, 1e-300), 0.0, 1.0)
+    off = ~np.eye(d, dtype=bool).ravel()
+    mean[..., off] *= keep[..., off]
+    return mean.reshape(n, d, d)
+
+
 def pixel_noise(residuals: list, tile: int = NOISE_TILE) -> np.ndarray:
     """(H, W, C): each pixel's variance of the target about the answer's expected render, from ``residuals``
     (render - target, two or more independent renders of one view): their mean square less their own spread
@@ -352,12 +386,16 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     for group in coupled_maps(problem):
         grid = joint_grid([shapes[fp.key] for fp in group])
         size = sum(fp.channels for fp in group)
-        joint.append((group, grid, np.zeros((grid[0] * grid[1], size, size))))
-    # Each material's parameters moved as wholes (every texel of each together): (keys, channels, block (D, D)).
+        # The blocks and the sums of their products' squares (the blocks' own noise, ``significant_block``).
+        cells = grid[0] * grid[1]
+        joint.append((group, grid, np.zeros((cells, size, size)), np.zeros((cells, size, size))))
+    # Each material's parameters moved as wholes (every texel of each together): (keys, channels, block (D, D),
+    # its products' squares).
     wholes = []
     for group in material_groups(problem):
-        wholes.append(([fp.key for fp in group], [fp.channels for fp in group],
-                       np.zeros((sum(fp.channels for fp in group),) * 2)))
+        size = sum(fp.channels for fp in group)
+        wholes.append(([fp.key for fp in group], [fp.channels for fp in group], np.zeros((size, size)),
+                       np.zeros((size, size))))
     # Two independent estimates of the residual's gradient J^T r, summed over the views (see ``offset``).
     gradient = [{key: np.zeros(shape) for key, shape in shapes.items()} for _ in range(GRADIENT_ESTIMATES)]
     # Each map's 2 x 2 tiles moved together: the product of two independent estimates of their summed gradient.
@@ -421,12 +459,16 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             for fp in problem.fitted:  # the probes' estimate of the same, should forward mode be refused
                 probed_c[fp.key] += (_whole_sums(grads[0][fp.key], fp.channels) *
                                      _whole_sums(grads[1][fp.key], fp.channels) / probes)
-            for keys, chans, block in wholes:
+            for keys, chans, block, squares in wholes:
                 a, b = (np.concatenate([_whole_sums(g[key], c) for key, c in zip(keys, chans)]) for g in grads[:2])
-                block += 0.5 * (np.outer(a, b) + np.outer(b, a)) / probes
-            for group, grid, block in joint:
+                product = 0.5 * (np.outer(a, b) + np.outer(b, a)) / probes
+                block += product
+                squares += product * product
+            for group, grid, block, squares in joint:
                 a, b = (np.concatenate([cell_sums(g[fp.key], grid) for fp in group], axis=1) for g in grads[:2])
-                block += 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / probes
+                product = 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / probes
+                block += product
+                squares += product * product
     notes = []
     if refused is not None:
         curvature_c = probed_c
@@ -439,11 +481,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
     inflation, correlation, noise_factor = {}, {}, {}
-    for group, grid, block in joint:
+    samples = len(problem.sensors) * probes  # the products summed into every block
+    for group, grid, block, squares in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
         prior = np.concatenate([np.full(fp.channels, 12.0 / (fp.mapping.hi - fp.mapping.lo) ** 2 *
                                         np.prod(shapes[fp.key][:2]) / float(grid[0] * grid[1])) for fp in group])
-        factors = inflation_from_blocks(block / noise, prior)
+        factors = inflation_from_blocks(significant_block(block, squares, samples, grid) / noise, prior)
         start = 0
         for fp in group:
             cells = factors[:, start:start + fp.channels].reshape(*grid, fp.channels)
@@ -451,10 +494,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             start += fp.channels
     whole_inflation = {}
     spans = {fp.key: fp.mapping.hi - fp.mapping.lo for fp in problem.fitted}
-    for keys, chans, block in wholes:
+    for keys, chans, block, squares in wholes:
         # Each parameter as one value: its prior is one value's (unlike a cell's, which moves n texels).
         prior = np.concatenate([np.full(c, 12.0 / spans[key] ** 2) for key, c in zip(keys, chans)])
-        factors = inflation_from_blocks((block / noise)[None], prior)[0]
+        whole = significant_block(block[None], squares[None], samples, (1, 1))[0]
+        factors = inflation_from_blocks((whole / noise)[None], prior)[0]
         start = 0
         for key, c in zip(keys, chans):
             whole_inflation[key] = factors[start:start + c]

@@ -119,6 +119,47 @@ def test_coupled_parameters_widen_each_others_sigma_by_their_block():
     assert np.all(factors == JOINT_INFLATION) and np.all(np.isfinite(factors))
 
 
+def _probe_blocks(correlation: float, noise: float, grid=(24, 24), samples: int = 32, seed: int = 0):
+    """Coupling blocks as the analysis sums them: per cell, ``samples`` products of two estimates of a probe's
+    gradient (the same signal ``u`` with independent noise ``noise`` times its scale each), and their squares."""
+    rng = np.random.default_rng(seed)
+    scale = np.array([1.0, 0.3, 3.0])
+    truth = np.eye(3)
+    truth[0, 2] = truth[2, 0] = correlation
+    root = np.linalg.cholesky(truth * np.outer(scale, scale))
+    cells = grid[0] * grid[1]
+    blocks, squares = np.zeros((cells, 3, 3)), np.zeros((cells, 3, 3))
+    for _ in range(samples):
+        u = rng.normal(size=(cells, 3)) @ root.T
+        a, b = (u + noise * scale * rng.normal(size=(cells, 3)) for _ in range(2))
+        product = 0.5 * (a[:, :, None] * b[:, None, :] + b[:, :, None] * a[:, None, :]) / samples
+        blocks += product
+        squares += product * product
+    return blocks, squares, truth
+
+
+def test_a_blocks_noise_does_not_read_as_coupling_once_pooled_and_kept_by_its_significance():
+    """The product of two noisy gradient estimates is unbiased, but ``[H⁻¹]_aa · H_aa`` of a noisy block is not:
+    noise in its off-diagonal terms reads as coupling. Uncoupled parameters whose probes' noise is 3x their signal
+    get the cap from the raw blocks; pooled and kept by significance, about 1. A true coupling survives."""
+    from fitting.uncertainty import JOINT_INFLATION, inflation_from_blocks, significant_block
+
+    grid, prior = (24, 24), np.full(3, 1e-3)
+    blocks, squares, _ = _probe_blocks(0.0, 3.0, grid)
+    raw = np.median(inflation_from_blocks(blocks, prior), axis=0)
+    kept = np.median(inflation_from_blocks(significant_block(blocks, squares, 32, grid), prior), axis=0)
+    assert np.all(raw > 0.5 * JOINT_INFLATION)
+    assert np.all(kept < 1.3)
+    blocks, squares, truth = _probe_blocks(0.9, 1.0, grid, seed=1)
+    expected = np.diag(np.linalg.inv(truth)) * np.diag(truth)  # 5.26, 1, 5.26
+    kept = np.median(inflation_from_blocks(significant_block(blocks, squares, 32, grid), prior), axis=0)
+    np.testing.assert_allclose(kept, expected, rtol=0.15)
+    # Uncoupled and noiseless: nothing to take out, and nothing invented.
+    blocks, squares, _ = _probe_blocks(0.0, 0.0, grid, seed=2)
+    kept = inflation_from_blocks(significant_block(blocks, squares, 32, grid), prior)
+    assert np.median(kept) < 1.05
+
+
 def test_a_parameter_that_trades_against_another_gets_a_warning_line():
     from types import SimpleNamespace
 
