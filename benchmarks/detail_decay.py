@@ -11,6 +11,8 @@ record and a chart (error against step, one panel per case and parameter).
         [--results docs/results/detail_decay.json]
 
 A record that exists is updated: runs of other (case, decay) pairs are kept, so the cases can be run apart.
+``--release R`` runs the same with the decay off for the last ``R`` of the steps (``fit.detail_release``; the
+default 0 keeps it on to the end, as the record's first runs were made), a variant of its own in the record.
 The step counts in the docs are those the 120-s corpus runs made (``docs/results/corpus.json``).
 
     python benchmarks/detail_decay.py --step-cost
@@ -51,8 +53,9 @@ def parse_cases(text: str) -> list[tuple[str, int]]:
     return out
 
 
-def run(name: str, steps: int, decay: float) -> dict:
-    """One fit of case ``name`` for ``steps`` steps with ``fit.detail_decay = decay``; its errors along the fit."""
+def run(name: str, steps: int, decay: float, release: float = 0.0) -> dict:
+    """One fit of case ``name`` for ``steps`` steps with ``fit.detail_decay = decay`` (off for the last ``release``
+    of the steps: ``fit.detail_release``); its errors along the fit."""
     import corpus
     import corpus_cases
     from fitting import config_from_dict, fit
@@ -65,6 +68,7 @@ def run(name: str, steps: int, decay: float) -> dict:
         raise SystemExit(f"pbrfit: error: --cases: {name!r} needs a shared asset that is absent here")
     table = corpus.case_table(case, 0, steps)
     table["fit"]["detail_decay"] = float(decay)
+    table["fit"]["detail_release"] = float(release)
     table["fit"]["analysis"] = False  # the optimiser's map is what is measured
     t0 = time.perf_counter()
     report = fit(config_from_dict(table), None).report
@@ -73,7 +77,7 @@ def run(name: str, steps: int, decay: float) -> dict:
                for h in report["history"] if "map_error" in h]
     final = {param: entry.get("rmse_seen") for param, entry in report["params"].items()}
     best = {param: min((e[param], s) for s, e in history if param in e) for param in final}
-    return {"case": name, "decay": float(decay), "steps": report["iterations"], "seconds": report["seconds"],
+    return {"case": name, "decay": float(decay), "release": float(release), "steps": report["iterations"], "seconds": report["seconds"],
             "wall_seconds": wall, "final": final, "start": {p: e.get("rmse_initial") for p, e in report["params"].items()},
             "lowest": {p: {"rmse": b[0], "step": b[1]} for p, b in best.items()}, "history": history}
 
@@ -147,6 +151,9 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", help="CASE:STEPS, comma-separated")
     parser.add_argument("--step-cost", action="store_true", help="time the optimiser's step alone, and exit")
     parser.add_argument("--decays", default="0,1", help="fit.detail_decay values, comma-separated (default 0,1)")
+    parser.add_argument("--release", type=float, default=0.0,
+                        help="fit.detail_release: the decay off for this last share of the steps (default 0: on to "
+                             "the end; the map measured is then the released one, before the views' choice)")
     parser.add_argument("--results", default=str(RESULTS), help="the JSON record (a .png chart beside it)")
     args = parser.parse_args(argv)
     os.environ.setdefault("TQDM_DISABLE", "1")
@@ -168,13 +175,15 @@ def main(argv=None) -> int:
     data.setdefault("note", "the map after the last step, before the analysis (RMSE over seen texels on the metric grid)")
     data.update(machine=f"{platform.machine()}, {os.cpu_count()}-core CPU, {mi.variant()}",
                 mitsuba=mi.__version__, drjit=dr.__version__,
-                command="python benchmarks/detail_decay.py --cases CASE:STEPS,... --decays D,...")
+                command="python benchmarks/detail_decay.py --cases CASE:STEPS,... --decays D,... [--release R]")
     for name, steps in cases:
         for decay in decays:
-            record = dict(run(name, steps, decay), variant="decoupled decay, next coarser level")
+            variant = "decoupled decay, next coarser level" + (f", released for the last {args.release:g}"
+                                                               if args.release else "")
+            record = dict(run(name, steps, decay, args.release), variant=variant)
             ends = ", ".join(f"{p} {v:.3f} (lowest {record['lowest'][p]['rmse']:.3f} at step "
                              f"{record['lowest'][p]['step']})" for p, v in record["final"].items())
-            print(f"{name}, {steps} steps, detail_decay {decay:g}: {ends}; {record['seconds']:.0f} s of steps",
+            print(f"{name}, {steps} steps, detail_decay {decay:g}, release {args.release:g}: {ends}; {record['seconds']:.0f} s of steps",
                   flush=True)
             data["runs"] = [r for r in data["runs"] if (r["case"], r["decay"], r.get("variant")) !=
                             (name, decay, record["variant"])] + [record]

@@ -195,6 +195,9 @@ class FitSettings:
     #: Per step, a map's detail beyond its ladder's coarser level shrinks by the rate times this (fitting/latents.py
     #: ``shrink_detail``, a decoupled decay in latent units): the texels the views do not pull stop walking. 0: off.
     detail_decay: float = 0.3
+    #: For this last share of the budget the decay is off, the decayed maps kept aside; after the last step each
+    #: map keeps its released version only where the views prefer it (fitting/release.py). 0: never released.
+    detail_release: float = 0.25
     seed: int = 0
     checkpoint_every: int = 25
     #: Guards: factor on the rate after a non-finite step; consecutive skips before giving up;
@@ -475,6 +478,8 @@ def _check_fit(f: FitSettings, synthetic: bool, check: _Checker):
                  what="a number > 1 (times the best loss)")
     check.number("fit.averaging", f.averaging, 0, 1, hi_open=True)
     check.number("fit.detail_decay", f.detail_decay, 0, 20)
+    check.number("fit.detail_release", f.detail_release, 0, 0.5,
+                 what="a share of the budget in [0, 0.5] (0: the decay stays on to the end)")
     # Adam divides by 1 - beta**t: beta = 1 would divide by zero.
     check.number("fit.beta1", f.beta1, 0, 1, hi_open=True)
     check.number("fit.beta2", f.beta2, 0, 1, lo_open=True, hi_open=True)

@@ -8,14 +8,16 @@ The parts, each in its module:
 - ``render_loss`` (step.py): one differentiable step's loss and gradients;
 - ``FitState`` and the checkpoint (state.py);
 - ``OutputFolder`` and everything written (outputs.py);
-- ``texel_uncertainty`` (uncertainty.py) and ``select_models`` (select.py), once at the end.
+- ``choose_released`` (release.py), ``texel_uncertainty`` (uncertainty.py) and ``select_models`` (select.py),
+  once at the end.
 
 One step: pick the step's views (seeded by (seed, step), so a resumed fit
 draws the same ones), render them with the current physical values and
 backpropagate, skip the step if a gradient is not finite (the guard halves
 the rate and counts it), else take an Adam step at the scheduled rate (each map's detail beyond its
 ladder's coarser level then decaying a little: ``Latents.shrink_detail``) and fold
-the latents into their running averages. Every ``checkpoint_every`` steps the
+the latents into their running averages; for the budget's last ``fit.detail_release`` the decay is off, the
+maps' estimates at that moment kept aside (release.py). Every ``checkpoint_every`` steps the
 checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
 are not charged to it, nor is compiling a ladder level's kernels (a throw-away
@@ -24,7 +26,8 @@ a compile of several seconds pushed the progress past the next level's start
 during the step that paid for it, and the ladder skipped its levels one step
 each (a 40-s TwoSidedPlane fit spent 20 s in four such steps).
 
-After the last step, ``FitRun.analyse`` gives every texel an uncertainty (uncertainty.py) and keeps,
+After the last step, ``FitRun.analyse`` keeps each map decayed or released as the views prefer (release.py),
+gives every texel an uncertainty (uncertainty.py) and keeps,
 per parameter, the simplest model the views support (select.py: the map, one constant, or the start);
 its time is reported apart (``analysis_seconds``), not charged to the budget. ``fit.analysis = false`` skips
 it (the report warns; a resume with it on analyses the finished fit).
@@ -59,6 +62,7 @@ from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
                       write_side_by_side, write_truth_and_error, write_uncertainty)
 from .problem import Problem
+from .release import choose_released
 from .resample import level_for
 from .select import select_models
 from .uncertainty import summarise, texel_uncertainty, warning_for
@@ -141,6 +145,9 @@ class FitRun:
         self.compile_seconds = 0.0
         #: What ``fitting.colour_start`` did before the first step (None: nothing, or a resumed fit).
         self.colour_start = None
+        #: The maps' estimates when the decay was released ({key: physical}; fitting/release.py), and the views'
+        #: choice between them and the released maps, by parameter name (filled by ``analyse``).
+        self.decayed, self.release = None, {}
 
     # -------------------------------------------------------------- start / restore
     def start(self):
@@ -163,6 +170,13 @@ class FitRun:
         check_arrays(path, self.problem.fitted, meta, arrays)
         self.state = FitState.from_json(meta["state"], path)
         self.latents.load_arrays(arrays, meta["levels"], meta["level_steps"])
+        if self.state.released_at is not None:
+            missing = [fp.name for fp in self._releasable() if f"decayed::{fp.key}" not in arrays]
+            if missing:
+                raise FitError(f"{path}: the checkpoint was released at step {self.state.released_at} but holds no "
+                               f"decayed {missing[0]}; start again without --resume")
+            self.decayed = {fp.key: np.asarray(arrays[f"decayed::{fp.key}"], np.float64) for fp in self._releasable()}
+            self.latents.detail_decay = 0.0
         self.best = {key: mi.TensorXf(np.ascontiguousarray(arrays[f"best::{key}"], np.float32))
                      for key in self.latents.fitted if f"best::{key}" in arrays} or self.latents.snapshot()
 
@@ -170,6 +184,8 @@ class FitRun:
         arrays = self.latents.to_arrays()
         for key, latent in self.best.items():
             arrays[f"best::{key}"] = np.asarray(latent.numpy(), np.float32)
+        for key, value in (self.decayed or {}).items():
+            arrays[f"decayed::{key}"] = np.asarray(value, np.float32)
         meta = {"state": self.state.to_json(), "levels": dict(self.latents.levels),
                 "level_steps": dict(self.latents.level_steps), "config": config_print,
                 "targets": self.problem.digest}
@@ -196,6 +212,9 @@ class FitRun:
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
         estimates = self.answers()
+        if self.decayed:  # each map decayed or released, as the views prefer (fitting/release.py)
+            estimates, self.release = choose_released(self.problem, estimates, self.decayed,
+                                                      max(16, 4 * self.settings.spp))
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
@@ -216,9 +235,24 @@ class FitRun:
         self.analysis_notes = list(found.notes or [])
         self.analysis_seconds = time.perf_counter() - t0
 
+    def _releasable(self) -> list:
+        return [fp for fp in self.problem.fitted if fp.kind == "map"]
+
+    def _release(self):
+        """For the budget's last ``fit.detail_release``: the maps' estimates kept aside and the decay off
+        (fitting/release.py)."""
+        s, state = self.settings, self.state
+        if (state.released_at is not None or s.detail_release <= 0 or self.latents.detail_decay <= 0
+                or self.progress() < 1.0 - s.detail_release or not self._releasable()):
+            return
+        self.decayed = {fp.key: np.asarray(self.latents.estimate(fp.key), np.float64) for fp in self._releasable()}
+        state.released_at = state.step
+        self.latents.detail_decay = 0.0
+
     def step(self):
         """One step; raises ``_Stop`` when a guard ends the fit."""
         s, state = self.settings, self.state
+        self._release()
         t0 = time.perf_counter()
         changed = False
         for fp in self.problem.fitted:
@@ -371,6 +405,8 @@ class FitRun:
                     entry["neighbour_correlation_median"] = self.correlation[fp.key]
                 if fp.key in self.noise_factor:
                     entry["noise_factor"] = self.noise_factor[fp.key]
+                if fp.name in self.release:
+                    entry["release"] = dict(self.release[fp.name], at_step=state.released_at)
                 warning = warning_for(fp, entry)
                 if warning:
                     warnings.append(warning)

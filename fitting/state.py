@@ -31,7 +31,7 @@ FORMAT_VERSION = 2
 #: checkpoint without bound (docs/performance.md).
 HISTORY_POINTS = 2000
 #: ``FitState`` fields that a checkpoint written before them lacks (their defaults are right for it).
-OPTIONAL_FIELDS = {"view_reference"}
+OPTIONAL_FIELDS = {"view_reference", "released_at"}
 
 
 class FitError(RuntimeError):
@@ -57,6 +57,8 @@ class FitState:
     level_changes: list = field(default_factory=list)
     #: Each view's first loss, by view number (a string: JSON's keys), that its later losses are divided by.
     view_reference: dict = field(default_factory=dict)
+    #: The step at which the detail decay was released (fitting/release.py), None before.
+    released_at: int | None = None
 
     def relative_loss(self, views, losses) -> float | None:
         """The mean over ``views`` of each one's loss over its first loss (None where no view has a first loss

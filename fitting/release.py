@@ -1,0 +1,66 @@
+"""The detail decay released for the end of the fit, and each map's version chosen by the views.
+
+The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of texels the views do not pull, but
+it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
+pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
+see"). To a texel's own gradient the two look alike; to the renders they do not. So for the last
+``fit.detail_release`` of the budget (default a quarter) the decay is off: the maps' estimates at that moment are
+kept aside (the *decayed* maps, in the checkpoint), and the optimiser goes on without it, at the schedule's
+lowest rates, where a walk is slow and a pulled detail grows back. After the last step the judge of the model
+selection (``fitting.select.HeldOutJudge``: every view at common random numbers, the held-out ones included)
+starts from every map decayed and gives each map in turn its *released* version where that renders better by
+two standard errors and ``RELEASE_MARGIN`` (5 %) of the loss: on a tie the decayed map stays, the one with less
+detail than the views have shown (renders cannot referee a small trade between maps: a released map that renders
+1-2 % better was measured further from its truth). With ``fit.analysis = false`` nothing chooses and the maps are the released ones; a
+later ``--resume`` with the analysis on chooses (the decayed maps are in the checkpoint).
+
+Measured (docs/fitting.md, "The decay released for the end"): at 120 s the metalness sphere 0.202 -> 0.115 (its
+released map renders 30 % better), while maps the views barely pull lose a little where released, which the judge
+is there to refuse.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .select import OVERRULE_MARGIN, HeldOutJudge, degrees_of_freedom
+
+#: The released version of a map replaces its decayed one where its loss is lower by this share of the loss (and
+#: by two standard errors): the margin by which the views overrule a parameter's start (``select.OVERRULE_MARGIN``),
+#: the decayed map being the answer with the less detail. Measured first at the flips' 1 %: the judge then took
+#: WaterBottle's released roughness (1.2 % better) and ``bump_joint``'s released reflectance (1.7 %), both further
+#: from their truth (docs/fitting.md, "The decay released for the end").
+RELEASE_MARGIN = OVERRULE_MARGIN
+
+
+def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[dict, dict]:
+    """(answers {key: physical}, record {name: {...}}): each map of ``decayed`` {key: physical} at its decayed
+    version unless its ``released`` one renders better (module docstring); parameters without a decayed version
+    keep their released answer."""
+    judge = HeldOutJudge(problem, spp)
+    chosen = {key: value for key, value in released.items()}
+    chosen.update({key: value for key, value in decayed.items() if key in released})
+
+    def dof(answers):
+        return sum(degrees_of_freedom(np.asarray(answers[fp.key]), "map" if fp.kind == "map" else "constant")
+                   for fp in problem.fitted if fp.key in answers)
+
+    best = judge.residuals(chosen)
+    best_loss = judge.loss(best, dof(chosen))
+    record = {}
+    for fp in problem.fitted:
+        if fp.key not in decayed or fp.key not in released:
+            continue
+        trial = dict(chosen, **{fp.key: released[fp.key]})
+        squared = judge.residuals(trial)
+        loss = judge.loss(squared, dof(trial))
+        error = judge.standard_error(squared, best)
+        kept = best_loss - loss > max(2.0 * error, RELEASE_MARGIN * best_loss)
+        record[fp.name] = {"kept": "released" if kept else "decayed", "loss_released": loss,
+                           "loss_decayed": best_loss, "standard_error": error}
+        if kept:
+            chosen, best, best_loss = trial, squared, loss
+    problem.put_physical(chosen)
+    return chosen, record
+
+
+__all__ = ["choose_released", "RELEASE_MARGIN"]
