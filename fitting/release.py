@@ -37,22 +37,19 @@ def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[d
     version unless its ``released`` one renders better (module docstring); parameters without a decayed version
     keep their released answer."""
     judge = HeldOutJudge(problem, spp)
-    chosen = {key: value for key, value in released.items()}
-    chosen.update({key: value for key, value in decayed.items() if key in released})
-
-    def dof(answers):
-        return sum(degrees_of_freedom(np.asarray(answers[fp.key]), "map" if fp.kind == "map" else "constant")
-                   for fp in problem.fitted if fp.key in answers)
-
+    chosen = dict(released, **{key: value for key, value in decayed.items() if key in released})
+    # Either version of a map has the same texels: one charge for the degrees of freedom serves every trial.
+    dof = sum(degrees_of_freedom(np.asarray(chosen[fp.key]), "map" if fp.kind == "map" else "constant")
+              for fp in problem.fitted if fp.key in chosen)
     best = judge.residuals(chosen)
-    best_loss = judge.loss(best, dof(chosen))
+    best_loss = judge.loss(best, dof)
     record = {}
     for fp in problem.fitted:
         if fp.key not in decayed or fp.key not in released:
             continue
         trial = dict(chosen, **{fp.key: released[fp.key]})
         squared = judge.residuals(trial)
-        loss = judge.loss(squared, dof(trial))
+        loss = judge.loss(squared, dof)
         error = judge.standard_error(squared, best)
         kept = best_loss - loss > max(2.0 * error, RELEASE_MARGIN * best_loss)
         record[fp.name] = {"kept": "released" if kept else "decayed", "loss_released": loss,
