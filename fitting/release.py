@@ -3,8 +3,8 @@
 The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of texels the views do not pull, but
 it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
 pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
-see"). To a texel's own gradient the two look alike; to the renders they do not. So for the last
-``fit.detail_release`` of the budget (default a quarter) the decay is off: the maps' estimates at that moment are
+see"). To a texel's own gradient the two look alike; to the renders they do not. So, when asked, for the last
+``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the decay is off: the maps' estimates at that moment are
 kept aside (the *decayed* maps, in the checkpoint), and the optimiser goes on without it, at the schedule's
 lowest rates, where a walk is slow and a pulled detail grows back. After the last step the judge of the model
 selection (``fitting.select.HeldOutJudge``: every view at common random numbers, the held-out ones included)
@@ -16,7 +16,10 @@ later ``--resume`` with the analysis on chooses (the decayed maps are in the che
 
 Measured (docs/fitting.md, "The decay released for the end"): at 120 s the metalness sphere 0.202 -> 0.115 (its
 released map renders 30 % better), while maps the views barely pull lose a little where released, which the judge
-is there to refuse.
+is there to refuse. Not the default: the decayed maps kept aside are the estimates of three quarters of the
+budget, not the decayed fit's end, and in a short fit they are less converged than that end would be (a 40-step
+roughness map: 0.078 with the decay to the end, 0.233 released at a quarter, the decayed half kept and the model
+selection then preferring a constant). A fair comparison needs the decayed trajectory carried to the end too.
 """
 from __future__ import annotations
 

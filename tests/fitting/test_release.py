@@ -11,7 +11,7 @@ from fitting import fit
 def test_the_decay_is_released_for_the_budgets_last_share_and_the_decayed_maps_kept(tmp_path):
     from fitting.state import read_checkpoint
 
-    result = fit(map_config(iterations=8), tmp_path / "a")
+    result = fit(map_config(iterations=8, detail_release=0.25), tmp_path / "a")
     release = result.report["params"]["roughness"]["release"]
     # Released once the progress reached 1 - 0.25: at step 6 of 8.
     assert release["at_step"] == 6
@@ -20,16 +20,16 @@ def test_the_decay_is_released_for_the_budgets_last_share_and_the_decayed_maps_k
     _, arrays = read_checkpoint(tmp_path / "a" / "checkpoint")
     decayed = arrays["decayed::ball.bsdf.roughness.data"]
     assert decayed.shape == (8, 8, 1) and np.all((decayed >= 0) & (decayed <= 1))
-    never = fit(map_config(iterations=8, detail_release=0.0), tmp_path / "b")
+    never = fit(map_config(iterations=8), tmp_path / "b")  # the default: never released
     assert "release" not in never.report["params"]["roughness"]
     assert "decayed::ball.bsdf.roughness.data" not in read_checkpoint(tmp_path / "b" / "checkpoint")[1]
 
 
 def test_a_resume_after_the_release_equals_the_uninterrupted_fit(tmp_path):
-    whole = fit(map_config(iterations=8), tmp_path / "whole")
-    first = fit(map_config(iterations=8), tmp_path / "split", stop_after=7)
+    whole = fit(map_config(iterations=8, detail_release=0.25), tmp_path / "whole")
+    first = fit(map_config(iterations=8, detail_release=0.25), tmp_path / "split", stop_after=7)
     assert first.status == "interrupted"
-    second = fit(map_config(iterations=8), tmp_path / "split", resume=True)
+    second = fit(map_config(iterations=8, detail_release=0.25), tmp_path / "split", resume=True)
     assert second.status == "completed"
     a, b = whole.maps["roughness"], second.maps["roughness"]
     assert np.max(np.abs(a - b)) < 1e-3, f"resumed fit differs by {np.max(np.abs(a - b)):.2e}"
