@@ -77,7 +77,8 @@ def run(name: str, steps: int, decay: float, release: float = 0.0) -> dict:
                for h in report["history"] if "map_error" in h]
     final = {param: entry.get("rmse_seen") for param, entry in report["params"].items()}
     best = {param: min((e[param], s) for s, e in history if param in e) for param in final}
-    return {"case": name, "decay": float(decay), "release": float(release), "steps": report["iterations"], "seconds": report["seconds"],
+    return {"case": name, "decay": float(decay), "release": float(release), "steps": report["iterations"],
+            "seconds": report["seconds"],
             "wall_seconds": wall, "final": final, "start": {p: e.get("rmse_initial") for p, e in report["params"].items()},
             "lowest": {p: {"rmse": b[0], "step": b[1]} for p, b in best.items()}, "history": history}
 
@@ -183,8 +184,8 @@ def main(argv=None) -> int:
             record = dict(run(name, steps, decay, args.release), variant=variant)
             ends = ", ".join(f"{p} {v:.3f} (lowest {record['lowest'][p]['rmse']:.3f} at step "
                              f"{record['lowest'][p]['step']})" for p, v in record["final"].items())
-            print(f"{name}, {steps} steps, detail_decay {decay:g}, release {args.release:g}: {ends}; {record['seconds']:.0f} s of steps",
-                  flush=True)
+            print(f"{name}, {steps} steps, detail_decay {decay:g}, release {args.release:g}: {ends}; "
+                  f"{record['seconds']:.0f} s of steps", flush=True)
             data["runs"] = [r for r in data["runs"] if (r["case"], r["decay"], r.get("variant")) !=
                             (name, decay, record["variant"])] + [record]
             path.parent.mkdir(parents=True, exist_ok=True)

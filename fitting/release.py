@@ -4,15 +4,16 @@ The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of te
 it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
 pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
 see"). To a texel's own gradient the two look alike; to the renders they do not. So, when asked, for the last
-``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the decay is off: the maps' estimates at that moment are
-kept aside (the *decayed* maps, in the checkpoint), and the optimiser goes on without it, at the schedule's
-lowest rates, where a walk is slow and a pulled detail grows back. After the last step the judge of the model
-selection (``fitting.select.HeldOutJudge``: every view at common random numbers, the held-out ones included)
-starts from every map decayed and gives each map in turn its *released* version where that renders better by
-two standard errors and ``RELEASE_MARGIN`` (5 %) of the loss: on a tie the decayed map stays, the one with less
-detail than the views have shown (renders cannot referee a small trade between maps: a released map that renders
-1-2 % better was measured further from its truth). With ``fit.analysis = false`` nothing chooses and the maps are the released ones; a
-later ``--resume`` with the analysis on chooses (the decayed maps are in the checkpoint).
+``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the decay is off: the maps'
+estimates at that moment are kept aside (the *decayed* maps, in the checkpoint), and the optimiser goes on
+without it, at the schedule's lowest rates, where a walk is slow and a pulled detail grows back. After the last
+step the judge of the model selection (``fitting.select.HeldOutJudge``: every view at common random numbers, the
+held-out ones included) starts from every map decayed and gives each map in turn its *released* version where
+that renders better by two standard errors and ``RELEASE_MARGIN`` (5 %) of the loss: on a tie the decayed map
+stays, the one with less detail than the views have shown (renders cannot referee a small trade between maps: a
+released map that renders 1-2 % better was measured further from its truth). With ``fit.analysis = false``
+nothing chooses and the maps are the released ones; a later ``--resume`` with the analysis on chooses (the
+decayed maps are in the checkpoint).
 
 Measured (docs/fitting.md, "The decay released for the end"): at 120 s the metalness sphere 0.202 -> 0.115 (its
 released map renders 30 % better), while maps the views barely pull lose a little where released, which the judge
@@ -38,7 +39,7 @@ RELEASE_MARGIN = OVERRULE_MARGIN
 def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[dict, dict]:
     """(answers {key: physical}, record {name: {...}}): each map of ``decayed`` {key: physical} at its decayed
     version unless its ``released`` one renders better (module docstring); parameters without a decayed version
-    keep their released answer."""
+    keep their released answer. The scene is left as the last trial put it (the analysis puts its answers next)."""
     judge = HeldOutJudge(problem, spp)
     chosen = dict(released, **{key: value for key, value in decayed.items() if key in released})
     # Either version of a map has the same texels: one charge for the degrees of freedom serves every trial.
@@ -59,7 +60,6 @@ def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[d
                            "loss_decayed": best_loss, "standard_error": error}
         if kept:
             chosen, best, best_loss = trial, squared, loss
-    problem.put_physical(chosen)
     return chosen, record
 
 
