@@ -30,6 +30,7 @@ error and the run goes on.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -60,9 +61,11 @@ class UsageError(Exception):
 
 
 # ---------------------------------------------------------------- one case
-def case_table(case: dict, seconds: float, steps: int | None = None) -> dict:
-    """The case's config with the budget added, and nothing else (``steps``: a step count instead of seconds)."""
+def case_table(case: dict, seconds: float, steps: int | None = None, method: dict | None = None) -> dict:
+    """The case's config with the budget added, and nothing else (``steps``: a step count instead of seconds;
+    ``method``: ``[fit]`` options of a variant of the method, the same for every case, from ``--fit``)."""
     table = {name: dict(value) for name, value in case["config"].items()}
+    table["fit"].update(method or {})
     if steps:
         table["fit"].update(seconds=1e6, iterations=int(steps), progress=False)
     else:
@@ -118,14 +121,15 @@ def param_record(entry: dict, baseline_rmse) -> dict:
             "above_start": bool(ours is not None and start is not None and ours > start)}
 
 
-def run_case(name: str, case: dict, seconds: float, out: Path, steps: int | None = None) -> dict:
+def run_case(name: str, case: dict, seconds: float, out: Path, steps: int | None = None,
+             method: dict | None = None, tutorial: bool = True) -> dict:
     """Fit one case with pbrfit and with the tutorial loop, each for ``seconds``; return its record.
     ``steps``: pbrfit runs that many steps instead (a loaded machine changes only the seconds), and the
     tutorial loop runs for the seconds pbrfit took."""
     from fitting import config_from_dict, fit
     from fitting.baseline import baseline_fit
 
-    table = case_table(case, seconds, steps)
+    table = case_table(case, seconds, steps, method)
     budget = f"{steps} pbrfit steps, the tutorial loop for as long" if steps else f"{seconds:g} s per method"
     print(f"\n== {name}: {case['title']} ({budget})", flush=True)
     t0 = time.perf_counter()
@@ -136,8 +140,11 @@ def run_case(name: str, case: dict, seconds: float, out: Path, steps: int | None
           f"(set-up, targets, compile and outputs {setup:.1f} s)", flush=True)
     if steps:
         seconds = report["seconds"]
-    base = baseline_fit(config_from_dict(table), seconds)
-    print(f"tutorial loop: {base['steps']} steps in {base['seconds']:.1f} s", flush=True)
+    if tutorial:
+        base = baseline_fit(config_from_dict(table), seconds)
+        print(f"tutorial loop: {base['steps']} steps in {base['seconds']:.1f} s", flush=True)
+    else:  # a variant of the method, set against the default's run, which has the loop's figures
+        base = {"steps": None, "seconds": None, "final": {}}
     params = {pname: param_record(entry, base["final"].get(pname))
               for pname, entry in report["params"].items() if "rmse_seen" in entry}
     psnr = [v for v in report.get("held_out_psnr", {}).values() if number(v) is not None]
@@ -235,7 +242,7 @@ def markdown_table(records: dict) -> str:
 
 
 # ---------------------------------------------------------------- the chart
-def chart(records: dict, path: Path, seconds_note: str):
+def chart(records: dict, path: Path, seconds_note: str, title: str = "every case with the method's defaults"):
     """Per case and parameter, three bars: the error at the start, pbrfit's and the tutorial loop's."""
     import matplotlib
 
@@ -257,7 +264,7 @@ def chart(records: dict, path: Path, seconds_note: str):
     ax.axvline(TARGETS["rmse_identifiable"], color="k", lw=0.8, ls=":", label="target 0.05")
     ax.set_yticks(y, [label for label, _ in rows], fontsize=7)
     ax.set_xlabel("map RMSE over seen texels (heights: mean removed, over their range)")
-    ax.set_title(f"pbrfit corpus, every case with the method's defaults\n{seconds_note}", fontsize=9)
+    ax.set_title(f"pbrfit corpus, {title}\n{seconds_note}", fontsize=9)
     ax.grid(axis="x", alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
@@ -290,7 +297,10 @@ def write_results(results: Path, data: dict, records: dict):
 def write_chart(results: Path, data: dict):
     """``corpus.png`` from a run's record (``data`` as in corpus.json)."""
     note = f"{data['seconds_per_case']:g} s per case and method, {data['machine']}"
-    chart(data["cases"], results / "corpus.png", note)
+    method = data.get("method_options")
+    title = ("every case with the method's defaults" if not method else
+             "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
+    chart(data["cases"], results / "corpus.png", note, title)
 
 
 def merge(paths: list[Path]) -> dict:
@@ -349,6 +359,30 @@ def _reanalysed(params: dict, after: dict) -> dict:
     return out
 
 
+def method_options(items: list[str]) -> dict:
+    """``--fit NAME=VALUE`` items as {name: value}, each checked against the fit table's fields."""
+    import tomllib
+
+    from fitting.config import FitSettings
+
+    known = {f.name for f in dataclasses.fields(FitSettings)}
+    options = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip().removeprefix("fit.")
+        if not sep or not name:
+            raise UsageError(f"--fit {item!r}: expected NAME=VALUE, e.g. detail_release=0.25")
+        if name not in known:
+            raise UsageError(f"--fit {item!r}: the fit table has no option {name!r}")
+        if name in ("params", "seconds", "iterations"):
+            raise UsageError(f"--fit {item!r}: {name} is the case's or the budget's, not the method's")
+        try:
+            options[name] = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError as error:
+            raise UsageError(f"--fit {item!r}: {text.strip()!r} is not a TOML value ({error})") from None
+    return options
+
+
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cases", help="comma-separated case names (default: all)")
@@ -361,7 +395,13 @@ def parse(argv):
     parser.add_argument("--merge", nargs="+", metavar="JSON", help="write one corpus.json and corpus.png from "
                         "earlier runs' records, in order (a case in several, from the last; a corpus_reanalyse.py "
                         "record replaces the figures of the cases merged before it) and print its table; fits nothing")
+    parser.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
+                        help="a [fit] option of a variant of the method, set for every case alike (a TOML value, "
+                        "e.g. detail_release=0.25; repeatable); the headline runs without it")
+    parser.add_argument("--no-tutorial", action="store_true", help="skip the tutorial loop (a variant of the "
+                        "method set against the default's run, which has the loop's figures)")
     args = parser.parse_args(argv)
+    args.method = method_options(args.fit)
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")
     return args
@@ -395,11 +435,14 @@ def main(argv=None) -> int:
     machine = f"{os.cpu_count()}-core CPU ({platform.processor() or platform.machine()}), {mi.variant()}"
     command = "python benchmarks/corpus.py" + "".join(
         f" {flag} {value}" for flag, value in (("--cases", args.cases), ("--seconds", args.seconds),
-                                                 ("--steps", args.steps)) if value)
+                                                 ("--steps", args.steps)) if value) + "".join(
+        f" --fit {item}" for item in args.fit) + (" --no-tutorial" if args.no_tutorial else "")
     records, skipped = {}, []
     data = {"benchmark": "corpus", "command": command, "machine": machine, "mitsuba": mi.__version__,
             "seconds_per_case": seconds, "full_budget": corpus_cases.SECONDS, "targets": TARGETS,
             "skipped": skipped, "cases": records}
+    if args.method:
+        data["method_options"] = args.method
     for name in names:
         case = corpus_cases.cases()[name]()
         if case is None:
@@ -407,7 +450,8 @@ def main(argv=None) -> int:
             print(f"\n== {name}: skipped (shared asset missing)", flush=True)
             continue
         try:
-            records[name] = run_case(name, case, seconds, Path(args.out), args.steps)
+            records[name] = run_case(name, case, seconds, Path(args.out), args.steps, args.method,
+                                     tutorial=not args.no_tutorial)
         except Exception as error:  # noqa: BLE001  (one failing case must not lose the others' figures)
             first = " ".join(str(error).split()) or type(error).__name__
             cause = error.__cause__ or error.__context__

@@ -195,9 +195,9 @@ class FitSettings:
     #: Per step, a map's detail beyond its ladder's coarser level shrinks by the rate times this (fitting/latents.py
     #: ``shrink_detail``, a decoupled decay in latent units): the texels the views do not pull stop walking. 0: off.
     detail_decay: float = 0.3
-    #: For this last share of the budget the decay is off, the decayed maps kept aside; after the last step each
-    #: map keeps its released version only where the views prefer it (fitting/release.py). 0 (the default): never
-    #: released; measured better on the metalness sphere, worse on short fits (docs/fitting.md).
+    #: For this last share of the budget the decay is off, and a copy of the latents goes on with it (each step
+    #: of the share renders both); after the last step each map keeps its released version only where the views
+    #: prefer it (fitting/release.py). 0 (the default): never released (docs/fitting.md).
     detail_release: float = 0.0
     seed: int = 0
     checkpoint_every: int = 25

@@ -16,8 +16,8 @@ draws the same ones), render them with the current physical values and
 backpropagate, skip the step if a gradient is not finite (the guard halves
 the rate and counts it), else take an Adam step at the scheduled rate (each map's detail beyond its
 ladder's coarser level then decaying a little: ``Latents.shrink_detail``) and fold
-the latents into their running averages; for the budget's last ``fit.detail_release`` the decay is off, the
-maps' estimates at that moment kept aside (release.py). Every ``checkpoint_every`` steps the
+the latents into their running averages; for the budget's last ``fit.detail_release`` the decay is off, and a
+copy of the latents goes on with it on the same views and seeds, each such step rendering both (release.py). Every ``checkpoint_every`` steps the
 checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
 are not charged to it, nor is compiling a ladder level's kernels (a throw-away
@@ -26,7 +26,8 @@ a compile of several seconds pushed the progress past the next level's start
 during the step that paid for it, and the ladder skipped its levels one step
 each (a 40-s TwoSidedPlane fit spent 20 s in four such steps).
 
-After the last step, ``FitRun.analyse`` keeps each map decayed or released as the views prefer (release.py),
+After the last step, ``FitRun.analyse`` keeps each map from the decayed or the released branch as the views
+prefer (release.py),
 gives every texel an uncertainty (uncertainty.py) and keeps,
 per parameter, the simplest model the views support (select.py: the map, one constant, or the start);
 its time is reported apart (``analysis_seconds``), not charged to the budget. ``fit.analysis = false`` skips
@@ -101,6 +102,10 @@ class _Stop(Exception):
         self.status, self.message = status, message
 
 
+#: The prefix of the decayed branch's arrays in a checkpoint (fitting/release.py).
+DECAYED = "decayed::"
+
+
 def schedule(name: str, progress: float, final_fraction: float) -> float:
     """Learning-rate multiplier at ``progress`` in [0, 1]."""
     p = min(max(progress, 0.0), 1.0)
@@ -145,8 +150,9 @@ class FitRun:
         self.compile_seconds = 0.0
         #: What ``fitting.colour_start`` did before the first step (None: nothing, or a resumed fit).
         self.colour_start = None
-        #: The maps' estimates when the decay was released ({key: physical}; fitting/release.py), and the views'
-        #: choice between them and the released maps, by parameter name (filled by ``analyse``).
+        #: From the release on (fitting/release.py), the fit's decayed branch: a second set of latents that goes
+        #: on with the decay on the very views and seeds of the released one; and the views' choice between the
+        #: two branches' maps, by parameter name (filled by ``analyse``).
         self.decayed, self.release = None, {}
 
     # -------------------------------------------------------------- start / restore
@@ -171,11 +177,14 @@ class FitRun:
         self.state = FitState.from_json(meta["state"], path)
         self.latents.load_arrays(arrays, meta["levels"], meta["level_steps"])
         if self.state.released_at is not None:
-            missing = [fp.name for fp in self._releasable() if f"decayed::{fp.key}" not in arrays]
-            if missing:
+            branch = {name[len(DECAYED):]: value for name, value in arrays.items() if name.startswith(DECAYED)}
+            if not branch or "decayed_level_steps" not in meta:
                 raise FitError(f"{path}: the checkpoint was released at step {self.state.released_at} but holds no "
-                               f"decayed {missing[0]}; start again without --resume")
-            self.decayed = {fp.key: np.asarray(arrays[f"decayed::{fp.key}"], np.float64) for fp in self._releasable()}
+                               "decayed branch; start again without --resume")
+            check_arrays(path, self.problem.fitted, {"levels": meta["levels"],
+                                                     "level_steps": meta["decayed_level_steps"]}, branch)
+            self.decayed = self._branch()
+            self.decayed.load_arrays(branch, meta["levels"], meta["decayed_level_steps"])
             self.latents.detail_decay = 0.0
         self.best = {key: mi.TensorXf(np.ascontiguousarray(arrays[f"best::{key}"], np.float32))
                      for key in self.latents.fitted if f"best::{key}" in arrays} or self.latents.snapshot()
@@ -184,11 +193,12 @@ class FitRun:
         arrays = self.latents.to_arrays()
         for key, latent in self.best.items():
             arrays[f"best::{key}"] = np.asarray(latent.numpy(), np.float32)
-        for key, value in (self.decayed or {}).items():
-            arrays[f"decayed::{key}"] = np.asarray(value, np.float32)
         meta = {"state": self.state.to_json(), "levels": dict(self.latents.levels),
                 "level_steps": dict(self.latents.level_steps), "config": config_print,
                 "targets": self.problem.digest}
+        if self.decayed is not None:
+            arrays.update({DECAYED + name: value for name, value in self.decayed.to_arrays().items()})
+            meta["decayed_level_steps"] = dict(self.decayed.level_steps)
         return meta, arrays
 
     # -------------------------------------------------------------- the step
@@ -212,8 +222,9 @@ class FitRun:
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
         estimates = self.answers()
-        if self.decayed:  # each map decayed or released, as the views prefer (fitting/release.py)
-            estimates, self.release = choose_released(self.problem, estimates, self.decayed,
+        if self.decayed is not None:  # each map decayed or released, as the views prefer (fitting/release.py)
+            decayed = {fp.key: self.decayed.estimate(fp.key) for fp in self._releasable()}
+            estimates, self.release = choose_released(self.problem, estimates, decayed,
                                                       max(16, 4 * self.settings.spp))
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
@@ -238,16 +249,33 @@ class FitRun:
     def _releasable(self) -> list:
         return [fp for fp in self.problem.fitted if fp.kind == "map"]
 
+    def _branch(self) -> Latents:
+        """Empty latents for the decayed branch, with the fit's decay (filled from the fit's at the release)."""
+        return Latents(self.problem.fitted, self.settings.beta1, self.settings.beta2, self.settings.detail_decay)
+
     def _release(self):
-        """For the budget's last ``fit.detail_release``: the maps' estimates kept aside and the decay off
-        (fitting/release.py)."""
+        """For the budget's last ``fit.detail_release``: the decay off, and a copy of the latents (Adam's moments
+        and averages too) that goes on with it, the decayed branch (fitting/release.py)."""
         s, state = self.settings, self.state
         if (state.released_at is not None or s.detail_release <= 0 or self.latents.detail_decay <= 0
                 or self.progress() < 1.0 - s.detail_release or not self._releasable()):
             return
-        self.decayed = {fp.key: np.asarray(self.latents.estimate(fp.key), np.float64) for fp in self._releasable()}
+        self.decayed = self._branch()
+        self.decayed.load_arrays(self.latents.to_arrays(), self.latents.levels, self.latents.level_steps)
         state.released_at = state.step
         self.latents.detail_decay = 0.0
+
+    def _step_decayed(self, views: list, rates: dict):
+        """The decayed branch's step on the released one's views and seeds: its answer is the one the fit would
+        have reached without the release, step for step (a non-finite step is dropped, as the fit's is)."""
+        branch = self.decayed
+        render_view_losses(self.problem, branch, views, self.settings.spp, self.settings.seed, self.state.step,
+                           self.loss_fn, self.view_loss)
+        if not branch.all_finite_gradients():
+            branch.clear_gradients()
+            return
+        branch.step(rates)
+        branch.fold_average(self.settings.averaging)
 
     def step(self):
         """One step; raises ``_Stop`` when a guard ends the fit."""
@@ -259,6 +287,8 @@ class FitRun:
             level = level_for(self.progress(), fp.levels) if fp.kind == "map" else 0
             if level != self.latents.levels[fp.key]:
                 self.latents.set_level(fp, level)
+                if self.decayed is not None:
+                    self.decayed.set_level(fp, level)
                 self.best[fp.key] = self.latents.snapshot()[fp.key]
                 state.level_changes.append({"step": state.step, "t": round(state.elapsed, 3), "name": fp.name,
                                             "resolution": fp.levels[level]})
@@ -283,9 +313,11 @@ class FitRun:
             self._skip()
             state.elapsed += time.perf_counter() - t0
             return
-        self.latents.step({fp.key: lr if fp.kind == "map" else lr * s.constant_lr / s.lr
-                           for fp in self.problem.fitted})
+        rates = {fp.key: lr if fp.kind == "map" else lr * s.constant_lr / s.lr for fp in self.problem.fitted}
+        self.latents.step(rates)
         self.latents.fold_average(s.averaging)
+        if self.decayed is not None:
+            self._step_decayed(views, rates)
         dr.sync_thread()
         state.elapsed += time.perf_counter() - t0
         state.step += 1

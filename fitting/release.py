@@ -4,23 +4,26 @@ The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of te
 it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
 pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
 see"). To a texel's own gradient the two look alike; to the renders they do not. So, when asked, for the last
-``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the decay is off: the maps'
-estimates at that moment are kept aside (the *decayed* maps, in the checkpoint), and the optimiser goes on
-without it, at the schedule's lowest rates, where a walk is slow and a pulled detail grows back. After the last
-step the judge of the model selection (``fitting.select.HeldOutJudge``: every view at common random numbers, the
-held-out ones included) starts from every map decayed and gives each map in turn its *released* version where
-that renders better by two standard errors and ``RELEASE_MARGIN`` (5 %) of the loss: on a tie the decayed map
-stays, the one with less detail than the views have shown (renders cannot referee a small trade between maps: a
-released map that renders 1-2 % better was measured further from its truth). With ``fit.analysis = false``
-nothing chooses and the maps are the released ones; a later ``--resume`` with the analysis on chooses (the
-decayed maps are in the checkpoint).
+``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the fit runs as two branches: the
+*released* one, the fit's own latents with the decay off, where at the schedule's lowest rates a walk is slow and
+a pulled detail grows back; and the *decayed* one, a copy of the latents (Adam's moments and averages too) taken
+at the release that goes on with the decay, on the very views and seeds of the released one. Each step of that
+share renders both, so at equal steps the decayed branch's map is the map of the fit never released
+(tests/fitting/test_release.py), and at equal seconds that share makes half the steps. Both are in the
+checkpoint (``decayed::`` arrays): a resume after the release equals the uninterrupted fit.
 
-Measured (docs/fitting.md, "The decay released for the end"): at 120 s the metalness sphere 0.202 -> 0.115 (its
-released map renders 30 % better), while maps the views barely pull lose a little where released, which the judge
-is there to refuse. Not the default: the decayed maps kept aside are the estimates of three quarters of the
-budget, not the decayed fit's end, and in a short fit they are less converged than that end would be (a 40-step
-roughness map: 0.078 with the decay to the end, 0.233 released at a quarter, the decayed half kept and the model
-selection then preferring a constant). A fair comparison needs the decayed trajectory carried to the end too.
+After the last step the judge of the model selection (``fitting.select.HeldOutJudge``: every view at common
+random numbers, the held-out ones included) starts from every map decayed and gives each map in turn its
+released version where that renders better by two standard errors and ``RELEASE_MARGIN`` (5 %) of the loss: on
+a tie the decayed map stays, the one with less detail than the views have shown (renders cannot referee a small
+trade between maps: a released map that renders 1-2 % better was measured further from its truth). With
+``fit.analysis = false`` nothing chooses and the maps are the released ones; a later ``--resume`` with the
+analysis on chooses.
+
+Measured (docs/fitting.md, "The decay released for the end"). A first version kept only the decayed maps of the
+release's moment, not a branch carried to the end: the metalness sphere went 0.202 -> 0.115 at 120 s, but in a
+short fit the maps kept aside were less converged than the decayed fit's end would have been (a 40-step
+roughness map: 0.078 with the decay to the end, 0.233 released at a quarter); the branch is that fix.
 """
 from __future__ import annotations
 

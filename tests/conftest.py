@@ -1,9 +1,21 @@
-"""Shared fixtures: the course's assets (skipped where absent) and a fixed-seed RNG."""
+"""Shared fixtures: the course's assets (skipped where absent) and a fixed-seed RNG.
+
+The suite runs on every core, one pytest worker per core (``-n auto`` in pyproject.toml): most of a test's time is
+Dr.Jit tracing and compiling kernels, on one thread, so one process left a 2-core machine half idle. Each worker's
+Dr.Jit pool gets its share of the cores, so that the workers' kernels do not oversubscribe them.
+"""
+import os
+
 import numpy as np
 import pytest
 
 import materials  # noqa: F401  (first: chooses libLLVM and the variant before Mitsuba starts)
 from scenes.assets import asset
+
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    import drjit as dr
+
+    dr.set_thread_count(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 
 @pytest.fixture

@@ -100,3 +100,23 @@ def test_a_reanalysis_of_the_same_fits_replaces_their_figures_in_a_merge(tmp_pat
     assert merged["cases"]["atlas"]["value"] == 2 and "analysis" not in merged["cases"]["atlas"]
     with pytest.raises(runner.UsageError, match=r"case 'dark' is in none of the runs merged before it"):
         runner.merge([again, run])
+
+
+def test_a_method_variant_is_set_for_every_case_alike_and_a_bad_one_named():
+    from benchmarks import corpus as bench
+
+    args = bench.parse(["--fit", "detail_release=0.25", "--fit", "fit.detail_decay=0.1", "--no-tutorial"])
+    assert args.method == {"detail_release": 0.25, "detail_decay": 0.1} and args.no_tutorial
+    assert bench.parse([]).method == {} and not bench.parse([]).no_tutorial
+    for name in ("metalness", "smooth"):
+        case = corpus.cases()[name]()
+        if case is None:
+            continue
+        table = bench.case_table(case, 120.0, method=args.method)
+        assert table["fit"]["detail_release"] == 0.25 and table["fit"]["params"] == case["config"]["fit"]["params"]
+        assert "detail_release" not in case["config"]["fit"]  # the case itself is left as it is
+        config_from_dict(table)  # a config the fitter takes
+    for bad, says in (("detal=1", "no option 'detal'"), ("detail_release", "NAME=VALUE"),
+                      ("params=['x']", "the case's or the budget's"), ("detail_release=[1", "not a TOML value")):
+        with pytest.raises(bench.UsageError, match=says):
+            bench.parse(["--fit", bad])

@@ -17,12 +17,32 @@ def test_the_decay_is_released_for_the_budgets_last_share_and_the_decayed_maps_k
     assert release["at_step"] == 6
     assert release["kept"] in ("released", "decayed")
     assert np.isfinite(release["loss_released"]) and np.isfinite(release["loss_decayed"])
-    _, arrays = read_checkpoint(tmp_path / "a" / "checkpoint")
-    decayed = arrays["decayed::ball.bsdf.roughness.data"]
-    assert decayed.shape == (8, 8, 1) and np.all((decayed >= 0) & (decayed <= 1))
+    meta, arrays = read_checkpoint(tmp_path / "a" / "checkpoint")
+    # The decayed branch is a whole set of latents (Adam's moments too), at the fit's level.
+    decayed = arrays["decayed::latent::ball.bsdf.roughness.data"]
+    assert decayed.shape == (8, 8, 1) and np.all(np.isfinite(decayed))
+    assert arrays["decayed::adam_m::ball.bsdf.roughness.data"].size == decayed.size
+    assert meta["decayed_level_steps"]["ball.bsdf.roughness.data"] >= 2
     never = fit(map_config(iterations=8), tmp_path / "b")  # the default: never released
     assert "release" not in never.report["params"]["roughness"]
-    assert "decayed::ball.bsdf.roughness.data" not in read_checkpoint(tmp_path / "b" / "checkpoint")[1]
+    assert not any(name.startswith("decayed::") for name in read_checkpoint(tmp_path / "b" / "checkpoint")[1])
+
+
+def test_the_decayed_branch_is_the_fit_without_the_release_step_for_step():
+    # With the decay released at step 12 of 16, the branch that keeps it goes on with the released fit's views
+    # and seeds: its map at the end is the map of the same fit never released (what the views then compare).
+    branch = {}
+
+    def keep_branch(run):
+        if run.decayed is not None:
+            branch["map"] = run.decayed.estimate(run.problem.fitted[0].key)
+            branch["released"] = run.answers()[run.problem.fitted[0].key]
+
+    fit(map_config(iterations=16, detail_release=0.25, analysis=False), hooks=(keep_branch,))
+    plain = fit(map_config(iterations=16, analysis=False))
+    assert np.max(np.abs(branch["map"] - plain.maps["roughness"])) < 1e-5
+    # ... and the released map went its own way from there.
+    assert np.max(np.abs(branch["released"] - plain.maps["roughness"])) > 1e-4
 
 
 def test_a_resume_after_the_release_equals_the_uninterrupted_fit(tmp_path):
