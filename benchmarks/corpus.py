@@ -334,6 +334,11 @@ def merge(paths: list[Path]) -> dict:
                          + ", ".join(f"{path}: {seconds:g} s" for path, seconds in budgets.items()) + ")")
     if not budgets:
         raise UsageError("--merge: no corpus run among the files, only reanalyses")
+    # A merge never mixes variants of the method: the headline's runs are all at the defaults.
+    methods = {path: (sources_data.get("method_options") or {}) for path, sources_data in sources if path in budgets}
+    if len({json.dumps(m, sort_keys=True) for m in methods.values()}) > 1:
+        raise UsageError("--merge: the runs fit with different method options ("
+                         + ", ".join(f"{path}: {m or 'the defaults'}" for path, m in methods.items()) + ")")
     order = list(corpus_cases.cases())
     ordered = {name: cases[name] for name in sorted(cases, key=lambda n: order.index(n) if n in order else len(order))}
     runs = [data for path, data in sources if path in budgets]
@@ -344,7 +349,8 @@ def merge(paths: list[Path]) -> dict:
             "machine": machines[0] if len(machines) == 1 else machines, "mitsuba": runs[0].get("mitsuba"),
             "seconds_per_case": next(iter(budgets.values())),
             "full_budget": runs[0].get("full_budget", corpus_cases.SECONDS), "targets": TARGETS,
-            "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered}
+            "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered,
+            **({"method_options": next(iter(methods.values()))} if any(methods.values()) else {})}
 
 
 def _reanalysed(params: dict, after: dict) -> dict:

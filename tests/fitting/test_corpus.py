@@ -79,6 +79,15 @@ def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_p
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(runner.UsageError, match=r"broken\.json: not a corpus record"):
         runner.merge([first, tmp_path / "broken.json"])
+    # A variant of the method merges with runs of the same variant only, and the merge says which it was.
+    import json
+
+    variant = tmp_path / "d.json"
+    variant.write_text(json.dumps(dict(json.loads(second.read_text()), method_options={"detail_release": 0.25})))
+    with pytest.raises(runner.UsageError, match=r"different method options .*the defaults"):
+        runner.merge([first, variant])
+    assert "method_options" not in merged
+    assert runner.merge([variant, variant])["method_options"] == {"detail_release": 0.25}
 
 
 def test_a_reanalysis_of_the_same_fits_replaces_their_figures_in_a_merge(tmp_path):
