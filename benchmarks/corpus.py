@@ -297,6 +297,12 @@ def write_results(results: Path, data: dict, records: dict):
 def write_chart(results: Path, data: dict):
     """``corpus.png`` from a run's record (``data`` as in corpus.json)."""
     note = f"{data['seconds_per_case']:g} s per case and method, {data['machine']}"
+    cases = [rec for rec in data["cases"].values() if "params" in rec]
+    commands = data["command"] if isinstance(data["command"], list) else [data["command"]]
+    if commands and all(command and " --steps " in command for command in commands):
+        note = f"each case at a fixed step count (see its command), {data['machine']}"
+    if cases and all(rec.get("baseline", {}).get("steps") is None for rec in cases):
+        note += "; the tutorial loop not run"
     method = data.get("method_options")
     title = ("every case with the method's defaults" if not method else
              "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
