@@ -17,8 +17,8 @@ backpropagate, skip the step if a gradient is not finite (the guard halves
 the rate and counts it), else take an Adam step at the scheduled rate (each map's detail beyond its
 ladder's coarser level then decaying a little: ``Latents.shrink_detail``) and fold
 the latents into their running averages; for the budget's last ``fit.detail_release`` the decay is off, and a
-copy of the latents goes on with it on the same views and seeds, each such step rendering both (release.py). Every ``checkpoint_every`` steps the
-checkpoint, maps, report, chart and page are written. The clock that the
+copy of the latents goes on with it on the same views and seeds, each such step rendering both (release.py).
+Every ``checkpoint_every`` steps the checkpoint, maps, report, chart and page are written. The clock that the
 ``seconds`` budget counts is the steps' own: metrics, checkpoints and pictures
 are not charged to it, nor is compiling a ladder level's kernels (a throw-away
 step at the new shapes, before the clock resumes: ``compile_seconds``). Charged,

@@ -23,7 +23,10 @@ analysis on chooses.
 Measured (docs/fitting.md, "The decay released for the end"). A first version kept only the decayed maps of the
 release's moment, not a branch carried to the end: the metalness sphere went 0.202 -> 0.115 at 120 s, but in a
 short fit the maps kept aside were less converged than the decayed fit's end would have been (a 40-step
-roughness map: 0.078 with the decay to the end, 0.233 released at a quarter); the branch is that fix.
+roughness map: 0.078 with the decay to the end, 0.233 released at a quarter); the branch is that fix. With it,
+on thirteen corpus cases at equal renders, the views took the released map on the metalness sphere and its joint
+fit only (0.202 -> 0.114, 0.196 -> 0.113) and kept the decayed one elsewhere, where the released one rendered
+within 1.2 % of it. Not the default until the corpus's headline is fitted again with it.
 """
 from __future__ import annotations
 
