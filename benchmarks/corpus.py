@@ -19,10 +19,14 @@ and tutorial errors).
     python benchmarks/corpus.py [--cases atlas,dark,...] [--seconds 20] [--out benchmarks/out/corpus]
                                 [--results docs/results] [--list]
     python benchmarks/corpus.py --merge A/corpus.json R/reanalysed.json B/corpus.json [--results docs/results]
+                                [--tutorial-from D/corpus.json]
 
 ``--merge`` joins runs made in parts (the whole protocol at 120 s is about two and a half hours on a 2-core
 machine) into one record and chart: the cases in the corpus's order, each with the command that measured it; a
-reanalysis record (``benchmarks/corpus_reanalyse.py``) in the list applies to the runs before it.
+reanalysis record (``benchmarks/corpus_reanalyse.py``) in the list applies to the runs before it. Runs of a
+variant made without the tutorial loop (``--no-tutorial``) take its figures from ``--tutorial-from``, a run of
+the same cases at the same budget that has them (the loop does not depend on the method's options); the record
+and the chart say where they came from.
 
 A case whose asset is absent is skipped with a note; a case that fails is recorded with its one-line
 error and the run goes on.
@@ -225,6 +229,26 @@ def _model_text(p: dict) -> str:
     return p["model"] or "n/a"
 
 
+def tally(records: dict) -> dict:
+    """The rows (case, parameter) against the issue's targets: how many are ahead of the tutorial loop and 3x or
+    more below it, end above their start, meet the identifiable RMSE (of those that have identifiable texels), the
+    calibration and the identifiable fraction; each {"met": n, "of": m}."""
+    rows = [p for rec in records.values() if "params" in rec for p in rec["params"].values()]
+
+    def count(values, test):
+        values = [v for v in values if v is not None]
+        return {"met": sum(1 for v in values if test(v)), "of": len(values)}
+
+    return {"ahead": count([p.get("ratio") for p in rows], lambda r: r > 1.0),
+            "ratio": count([p.get("ratio") for p in rows], lambda r: r >= TARGETS["ratio"]),
+            "above_start": count([p.get("above_start") for p in rows], bool),
+            "rmse_identifiable": count([p.get("rmse_identifiable") for p in rows],
+                                       lambda r: r <= TARGETS["rmse_identifiable"]),
+            "calibration": count([p.get("calibration") for p in rows], lambda c: c >= TARGETS["calibration"]),
+            "identifiable_fraction": count([p.get("identifiable_fraction") for p in rows],
+                                           lambda f: f >= TARGETS["identifiable_fraction"])}
+
+
 def print_table(records: dict):
     rows = [COLUMNS] + table_rows(records)
     widths = [max(len(str(r[i])) for r in rows) for i in range(len(COLUMNS))]
@@ -232,6 +256,14 @@ def print_table(records: dict):
         print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
         if i == 0:
             print("  ".join("-" * w for w in widths))
+    t = tally(records)
+    print(f"\nagainst the targets: ahead of the tutorial loop {t['ahead']['met']} of {t['ahead']['of']}, "
+          f"{TARGETS['ratio']:g}x or more {t['ratio']['met']}; above the start {t['above_start']['met']} of "
+          f"{t['above_start']['of']}; identifiable RMSE <= {TARGETS['rmse_identifiable']:g} "
+          f"{t['rmse_identifiable']['met']} of {t['rmse_identifiable']['of']}; calibration >= "
+          f"{TARGETS['calibration']:.0%} {t['calibration']['met']} of {t['calibration']['of']}; identifiable "
+          f">= {TARGETS['identifiable_fraction']:.0%} {t['identifiable_fraction']['met']} of "
+          f"{t['identifiable_fraction']['of']}")
 
 
 def markdown_table(records: dict) -> str:
@@ -288,6 +320,7 @@ def choose_cases(names: str | None) -> list[str]:
 
 def write_results(results: Path, data: dict, records: dict):
     results.mkdir(parents=True, exist_ok=True)
+    data = dict(data, against_targets=tally(records))
     tmp = results / "corpus.json.tmp"
     tmp.write_text(json.dumps(data, indent=1, default=str, allow_nan=False))
     tmp.replace(results / "corpus.json")
@@ -298,15 +331,57 @@ def write_chart(results: Path, data: dict):
     """``corpus.png`` from a run's record (``data`` as in corpus.json)."""
     note = f"{data['seconds_per_case']:g} s per case and method, {data['machine']}"
     cases = [rec for rec in data["cases"].values() if "params" in rec]
-    commands = data["command"] if isinstance(data["command"], list) else [data["command"]]
+    commands = [rec.get("command") or data["command"] for rec in cases] or [data["command"]]
+    commands = [c for command in commands for c in (command if isinstance(command, list) else [command])]
     if commands and all(command and " --steps " in command for command in commands):
         note = f"each case at a fixed step count (see its command), {data['machine']}"
     if cases and all(rec.get("baseline", {}).get("steps") is None for rec in cases):
         note += "; the tutorial loop not run"
-    method = data.get("method_options")
+    elif data.get("tutorial_from"):
+        note += f"\nthe tutorial loop at {data['seconds_per_case']:g} s from {Path(data['tutorial_from']['file']).name}"
+    method = beyond_defaults(data.get("method_options"))
     title = ("every case with the method's defaults" if not method else
              "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
     chart(data["cases"], results / "corpus.png", note, title)
+
+
+def beyond_defaults(method: dict | None) -> dict:
+    """The options of ``method`` that differ from the fit table's defaults of this code (a variant run before a
+    default changed to its value is a run at the defaults now)."""
+    from fitting.config import FitSettings
+
+    defaults = {f.name: f.default for f in dataclasses.fields(FitSettings)}
+    return {k: v for k, v in (method or {}).items() if k not in defaults or defaults[k] != v}
+
+
+def with_tutorial_from(data: dict, path: Path) -> dict:
+    """``data`` (a merged record) with the tutorial loop's figures of each case that ran without it taken from the
+    run recorded at ``path`` (same cases, same budget per case); raises ``UsageError`` naming what is missing."""
+    try:
+        source = json.loads(Path(path).read_text())
+        source_cases, budget = source["cases"], float(source["seconds_per_case"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise UsageError(f"--tutorial-from: {path}: not a corpus record ({type(error).__name__}: {error})") from error
+    if budget != float(data["seconds_per_case"]):
+        raise UsageError(f"--tutorial-from: {path}: its budget is {budget:g} s per case, the merged runs' "
+                         f"{float(data['seconds_per_case']):g} s")
+    cases = {}
+    for name, record in data["cases"].items():
+        if "params" not in record or record.get("baseline", {}).get("steps") is not None:
+            cases[name] = record
+            continue
+        theirs = source_cases.get(name, {})
+        if theirs.get("baseline", {}).get("steps") is None:
+            raise UsageError(f"--tutorial-from: {path}: case {name!r} has no tutorial loop's figures")
+        params = {}
+        for pname, p in record["params"].items():
+            base = number(theirs.get("params", {}).get(pname, {}).get("baseline_rmse"))
+            ours = p.get("rmse_seen")
+            params[pname] = dict(p, baseline_rmse=base, ratio=base / ours if base is not None and ours else None)
+        cases[name] = dict(record, params=params, baseline=dict(theirs["baseline"], source=portable(str(
+            Path(path).resolve()))))
+    return dict(data, cases=cases, tutorial_from={"file": portable(str(Path(path).resolve())),
+                                                  "command": source.get("command")})
 
 
 def merge(paths: list[Path]) -> dict:
@@ -328,7 +403,9 @@ def merge(paths: list[Path]) -> dict:
             raise UsageError(f"--merge: {path}: not a corpus record ({type(error).__name__}: {error})") from error
         sources.append((path, data))
         if not reanalysis:
-            cases.update({name: dict(record, command=data.get("command")) for name, record in records.items()})
+            # A merged record's cases keep the command that measured each (a run's take the run's).
+            cases.update({name: dict(record, command=record.get("command") or data.get("command"))
+                          for name, record in records.items()})
             continue
         for name, done in records.items():
             if name not in cases:
@@ -407,6 +484,8 @@ def parse(argv):
     parser.add_argument("--merge", nargs="+", metavar="JSON", help="write one corpus.json and corpus.png from "
                         "earlier runs' records, in order (a case in several, from the last; a corpus_reanalyse.py "
                         "record replaces the figures of the cases merged before it) and print its table; fits nothing")
+    parser.add_argument("--tutorial-from", metavar="JSON", help="with --merge: the tutorial loop's figures of the "
+                        "cases run without it (--no-tutorial), from this run of the same cases and budget")
     parser.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
                         help="a [fit] option of a variant of the method, set for every case alike (a TOML value, "
                         "e.g. detail_release=0.25; repeatable); the headline runs without it")
@@ -414,6 +493,8 @@ def parse(argv):
                         "method set against the default's run, which has the loop's figures)")
     args = parser.parse_args(argv)
     args.method = method_options(args.fit)
+    if args.tutorial_from and not args.merge:
+        raise UsageError("--tutorial-from: only with --merge (a run of its own measures the loop)")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")
     return args
@@ -429,6 +510,8 @@ def main(argv=None) -> int:
     if args.merge:
         try:
             data = merge([Path(p) for p in args.merge])
+            if args.tutorial_from:
+                data = with_tutorial_from(data, Path(args.tutorial_from))
         except UsageError as error:
             print(f"pbrfit: error: {error}", file=sys.stderr)
             return 2

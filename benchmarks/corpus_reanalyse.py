@@ -8,7 +8,7 @@ estimates of the original run. It prints, per parameter, the original report's f
 writes both to a JSON record.
 
     python benchmarks/corpus_reanalyse.py --fits /tmp/c120/out --cases waterbottle_sky --seconds 120 \\
-        --results /tmp/reanalysed [--set fitting.coarse.COARSER_LEVELS=0]
+        --results /tmp/reanalysed [--set fitting.coarse.COARSER_LEVELS=0] [--fit detail_release=0.25]
 
 ``--set`` changes a module constant of the analysis for the run (one the code reads when it runs, not a default
 bound into a signature): the same estimates analysed with and without a part of it.
@@ -55,7 +55,8 @@ def figures(report: dict) -> dict:
     return {name: {k: entry.get(k) for k in FIGURES} for name, entry in report["params"].items()}
 
 
-def reanalyse(name: str, fits: Path, work: Path, seconds: float, steps: int | None) -> dict:
+def reanalyse(name: str, fits: Path, work: Path, seconds: float, steps: int | None,
+              method: dict | None = None) -> dict:
     from corpus import case_table
     from fitting import config_from_dict, fit
     from fitting.corpus import case
@@ -67,7 +68,7 @@ def reanalyse(name: str, fits: Path, work: Path, seconds: float, steps: int | No
         shutil.rmtree(target)
     shutil.copytree(source, target)
     t0 = time.perf_counter()
-    result = fit(config_from_dict(case_table(case(name), seconds, steps)), target, resume=True)
+    result = fit(config_from_dict(case_table(case(name), seconds, steps, method)), target, resume=True)
     return {"before": figures(before), "after": figures(result.report), "iterations": result.report["iterations"],
             "analysis_seconds": result.report.get("analysis_seconds"), "wall_seconds": time.perf_counter() - t0}
 
@@ -78,17 +79,26 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", required=True, help="comma-separated case names")
     parser.add_argument("--seconds", type=float, default=120, help="the budget the fits ran with")
     parser.add_argument("--steps", type=int, default=None, help="the step count they ran with, if any")
+    parser.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
+                        help="the [fit] option of the method's variant the fits ran with, as given to corpus.py")
     parser.add_argument("--results", type=Path, default=Path("reanalysed"))
     parser.add_argument("--set", action="append", default=[], metavar="MODULE.NAME=VALUE",
                         help="change a module constant of the analysis for this run, e.g. "
                              "fitting.coarse.COARSER_LEVELS=0 (repeatable)")
     args = parser.parse_args(argv)
+    from corpus import UsageError, method_options
+
+    try:
+        method = method_options(args.fit)
+    except UsageError as error:
+        raise SystemExit(f"pbrfit: error: {error}") from None
     changed = dict(override(a) for a in args.set)
     args.results.mkdir(parents=True, exist_ok=True)
     record = {"benchmark": "corpus_reanalyse", "command": " ".join(sys.argv), "machine": platform.processor() or
-              platform.machine(), "changed": changed, "cases": {}}
+              platform.machine(), "changed": changed, **({"method_options": method} if method else {}), "cases": {}}
     for name in args.cases.split(","):
-        done = record["cases"][name] = reanalyse(name, args.fits, args.results / "out", args.seconds, args.steps)
+        done = record["cases"][name] = reanalyse(name, args.fits, args.results / "out", args.seconds, args.steps,
+                                                   method)
         print(f"\n== {name} ({done['iterations']} steps; analysis {done['analysis_seconds']:.0f} s)")
         for pname, after in done["after"].items():
             before = done["before"].get(pname, {})

@@ -64,6 +64,8 @@ def _run_record(path, seconds, cases):
 
 
 def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_path):
+    import json
+
     from benchmarks import corpus as runner
 
     first = _run_record(tmp_path / "a.json", 120.0, {"waterbottle_sky": 1, "atlas": 1})
@@ -73,6 +75,11 @@ def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_p
     assert merged["cases"]["atlas"]["value"] == 2 and merged["cases"]["waterbottle_sky"]["value"] == 1
     assert merged["cases"]["dark"]["command"].endswith("--cases dark,atlas")
     assert [m["cases"] for m in merged["merged_from"]] == [["waterbottle_sky", "atlas"], ["dark", "atlas"]]
+    # A merged record merges again, each case with the command that measured it.
+    (tmp_path / "ab.json").write_text(json.dumps(merged))
+    again = runner.merge([tmp_path / "ab.json"])
+    assert again["cases"]["dark"]["command"].endswith("--cases dark,atlas")
+    assert again["cases"]["waterbottle_sky"]["command"].endswith("--cases waterbottle_sky,atlas")
     other = _run_record(tmp_path / "c.json", 40.0, {"dark": 3})
     with pytest.raises(runner.UsageError, match=r"different budgets per case .*c\.json: 40 s"):
         runner.merge([first, other])
@@ -80,8 +87,6 @@ def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_p
     with pytest.raises(runner.UsageError, match=r"broken\.json: not a corpus record"):
         runner.merge([first, tmp_path / "broken.json"])
     # A variant of the method merges with runs of the same variant only, and the merge says which it was.
-    import json
-
     variant = tmp_path / "d.json"
     variant.write_text(json.dumps(dict(json.loads(second.read_text()), method_options={"detail_release": 0.25})))
     with pytest.raises(runner.UsageError, match=r"different method options .*the defaults"):
@@ -109,6 +114,80 @@ def test_a_reanalysis_of_the_same_fits_replaces_their_figures_in_a_merge(tmp_pat
     assert merged["cases"]["atlas"]["value"] == 2 and "analysis" not in merged["cases"]["atlas"]
     with pytest.raises(runner.UsageError, match=r"case 'dark' is in none of the runs merged before it"):
         runner.merge([again, run])
+
+
+def test_a_variant_run_without_the_tutorial_loop_takes_its_figures_from_the_defaults_run(tmp_path):
+    import json
+
+    from benchmarks import corpus as runner
+
+    loop = _run_record(tmp_path / "loop.json", 120.0, {"dark": 1, "atlas": 1})
+    variant = json.loads(_run_record(tmp_path / "v.json", 120.0, {"dark": 2}).read_text())
+    variant["method_options"] = {"detail_release": 0.25}
+    for record in variant["cases"].values():
+        record["baseline"] = {"steps": None, "seconds": None}
+        record["params"]["roughness"].update(rmse_seen=0.05, baseline_rmse=None)
+    (tmp_path / "v.json").write_text(json.dumps(variant))
+    loop_data = json.loads(loop.read_text())
+    for record in loop_data["cases"].values():
+        record["baseline"] = {"steps": 900, "seconds": 120.0}
+    loop.write_text(json.dumps(loop_data))
+    merged = runner.with_tutorial_from(runner.merge([tmp_path / "v.json"]), loop)
+    dark = merged["cases"]["dark"]
+    assert dark["baseline"]["steps"] == 900 and dark["baseline"]["source"].endswith("loop.json")
+    assert dark["params"]["roughness"]["baseline_rmse"] == 0.3 and abs(dark["params"]["roughness"]["ratio"] - 6) < 1e-12
+    assert merged["tutorial_from"]["file"].endswith("loop.json")
+    runner.write_chart(tmp_path, merged)
+    assert (tmp_path / "corpus.png").stat().st_size > 0
+    # A case the loop's run lacks, or another budget, is named; nothing is made up.
+    missing = json.loads((tmp_path / "v.json").read_text())
+    missing["cases"]["waterbottle_sky"] = missing["cases"]["dark"]
+    (tmp_path / "m.json").write_text(json.dumps(missing))
+    with pytest.raises(runner.UsageError, match=r"loop\.json: case 'waterbottle_sky' has no tutorial loop's figures"):
+        runner.with_tutorial_from(runner.merge([tmp_path / "m.json"]), loop)
+    other = _run_record(tmp_path / "forty.json", 40.0, {"dark": 1})
+    with pytest.raises(runner.UsageError, match=r"forty\.json: its budget is 40 s per case"):
+        runner.with_tutorial_from(runner.merge([tmp_path / "v.json"]), other)
+    with pytest.raises(runner.UsageError, match=r"only with --merge"):
+        runner.parse(["--tutorial-from", str(loop)])
+
+
+def test_a_reanalysis_takes_the_variant_its_fits_ran_with_and_names_a_bad_one(tmp_path):
+    from benchmarks import corpus_reanalyse
+
+    with pytest.raises(SystemExit, match=r"--fit 'detal=1': the fit table has no option 'detal'"):
+        corpus_reanalyse.main(["--fits", str(tmp_path), "--cases", "dark", "--fit", "detal=1",
+                               "--results", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists(), "nothing written for a refused command"
+
+
+def test_the_rows_are_counted_against_the_issues_targets():
+    from benchmarks import corpus as runner
+
+    def row(seen, ratio, identifiable, calibration, fraction, above=False):
+        return {"rmse_seen": seen, "ratio": ratio, "rmse_identifiable": identifiable, "calibration": calibration,
+                "identifiable_fraction": fraction, "above_start": above}
+
+    records = {"a": {"params": {"x": row(0.01, 12.0, 0.01, 0.95, 0.8), "y": row(0.2, 0.5, None, 0.5, 0.0, True)}},
+               "b": {"params": {"x": row(0.04, 2.0, 0.06, 0.9, 0.7)}}, "c": {"error": "failed"},
+               "d": {"params": {"x": row(0.04, None, 0.05, None, None)}}}
+    t = runner.tally(records)
+    assert t["ahead"] == {"met": 2, "of": 3} and t["ratio"] == {"met": 1, "of": 3}
+    assert t["above_start"] == {"met": 1, "of": 4} and t["rmse_identifiable"] == {"met": 2, "of": 3}
+    assert t["calibration"] == {"met": 2, "of": 3} and t["identifiable_fraction"] == {"met": 2, "of": 3}
+
+
+def test_a_variant_at_what_is_now_the_default_is_titled_as_the_defaults():
+    import dataclasses
+
+    from benchmarks import corpus as runner
+    from fitting.config import FitSettings
+
+    defaults = {f.name: f.default for f in dataclasses.fields(FitSettings)}
+    assert runner.beyond_defaults({"detail_release": defaults["detail_release"]}) == {}
+    assert runner.beyond_defaults({"detail_release": defaults["detail_release"] + 0.5}) == {
+        "detail_release": defaults["detail_release"] + 0.5}
+    assert runner.beyond_defaults(None) == {}
 
 
 def test_a_method_variant_is_set_for_every_case_alike_and_a_bad_one_named():
