@@ -197,8 +197,9 @@ class FitSettings:
     detail_decay: float = 0.3
     #: For this last share of the budget the decay is off, and a copy of the latents goes on with it (each step
     #: of the share renders both); after the last step each map keeps its released version only where the views
-    #: prefer it (fitting/release.py). 0 (the default): never released (docs/fitting.md).
-    detail_release: float = 0.0
+    #: prefer it (fitting/release.py). 0: never released. A quarter: measured on all twenty corpus cases at equal
+    #: renders (docs/fitting.md, "The release made the default").
+    detail_release: float = 0.25
     seed: int = 0
     checkpoint_every: int = 25
     #: Guards: factor on the rate after a non-finite step; consecutive skips before giving up;

@@ -4,7 +4,7 @@ The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of te
 it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
 pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
 see"). To a texel's own gradient the two look alike; to the renders they do not. So, when asked, for the last
-``fit.detail_release`` of the budget (a quarter, say; the default is 0: never) the fit runs as two branches: the
+``fit.detail_release`` of the budget (the default: a quarter; 0: never) the fit runs as two branches: the
 *released* one, the fit's own latents with the decay off, where at the schedule's lowest rates a walk is slow and
 a pulled detail grows back; and the *decayed* one, a copy of the latents (Adam's moments and averages too) taken
 at the release that goes on with the decay, on the very views and seeds of the released one. Each step of that
@@ -26,7 +26,8 @@ short fit the maps kept aside were less converged than the decayed fit's end wou
 roughness map: 0.078 with the decay to the end, 0.233 released at a quarter); the branch is that fix. With it,
 on thirteen corpus cases at equal renders, the views took the released map on the metalness sphere and its joint
 fit only (0.202 -> 0.114, 0.196 -> 0.113) and kept the decayed one elsewhere, where the released one rendered
-within 1.2 % of it. Not the default until the corpus's headline is fitted again with it.
+within 1.2 % of it; then on the corpus's seven other cases, and it became the default (docs/fitting.md, "The
+release made the default").
 """
 from __future__ import annotations
 

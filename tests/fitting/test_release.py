@@ -11,7 +11,7 @@ from fitting import fit
 def test_the_decay_is_released_for_the_budgets_last_share_and_the_decayed_maps_kept(tmp_path):
     from fitting.state import read_checkpoint
 
-    result = fit(map_config(iterations=8, detail_release=0.25), tmp_path / "a")
+    result = fit(map_config(iterations=8), tmp_path / "a")  # the default: the last quarter released
     release = result.report["params"]["roughness"]["release"]
     # Released once the progress reached 1 - 0.25: at step 6 of 8.
     assert release["at_step"] == 6
@@ -23,7 +23,7 @@ def test_the_decay_is_released_for_the_budgets_last_share_and_the_decayed_maps_k
     assert decayed.shape == (8, 8, 1) and np.all(np.isfinite(decayed))
     assert arrays["decayed::adam_m::ball.bsdf.roughness.data"].size == decayed.size
     assert meta["decayed_level_steps"]["ball.bsdf.roughness.data"] >= 2
-    never = fit(map_config(iterations=8), tmp_path / "b")  # the default: never released
+    never = fit(map_config(iterations=8, detail_release=0), tmp_path / "b")  # 0: never released
     assert "release" not in never.report["params"]["roughness"]
     assert not any(name.startswith("decayed::") for name in read_checkpoint(tmp_path / "b" / "checkpoint")[1])
 
@@ -39,7 +39,7 @@ def test_the_decayed_branch_is_the_fit_without_the_release_step_for_step():
             branch["released"] = run.answers()[run.problem.fitted[0].key]
 
     fit(map_config(iterations=16, detail_release=0.25, analysis=False), hooks=(keep_branch,))
-    plain = fit(map_config(iterations=16, analysis=False))
+    plain = fit(map_config(iterations=16, detail_release=0, analysis=False))
     assert np.max(np.abs(branch["map"] - plain.maps["roughness"])) < 1e-5
     # ... and the released map went its own way from there.
     assert np.max(np.abs(branch["released"] - plain.maps["roughness"])) > 1e-4
