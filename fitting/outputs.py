@@ -285,6 +285,20 @@ def loss_chart(path: Path, history: list, level_changes: list = (), title: str =
 
 
 # ---------------------------------------------------------------- the page
+def release_text(entry: dict) -> str:
+    """One line for a map's ``release`` record (fitting/release.py): which branch the views kept, and by how much
+    the released map rendered better than the decayed one (negative: worse)."""
+    decayed, released = entry.get("loss_decayed"), entry.get("loss_released")
+    kept = f"{entry.get('kept', '?')} kept"
+    if not decayed or released is None:
+        return kept
+    gain = (decayed - released) / decayed
+    error = entry.get("standard_error") or 0.0
+    errors = f", {abs(decayed - released) / error:.1f} standard errors" if error > 0 else ""
+    at = f"; released at step {entry['at_step']}" if entry.get("at_step") is not None else ""
+    return f"{kept} (the released map rendered {abs(gain):.1%} {'better' if gain >= 0 else 'worse'}{errors}{at})"
+
+
 def _figure_rows(report: dict) -> list[tuple[str, str]]:
     rows = [("status", report.get("status", "?")), ("message", report.get("message") or ""),
             ("steps", str(report.get("iterations"))), ("seconds (steps)", f"{report.get('seconds') or 0:.1f}")]
@@ -296,6 +310,8 @@ def _figure_rows(report: dict) -> list[tuple[str, str]]:
                 continue
             text = f"{value:.4f}" if isinstance(value, float) else json.dumps(value)
             rows.append((f"{name}: {field_name}", text))
+        if isinstance(p.get("release"), dict):
+            rows.append((f"{name}: release", release_text(p["release"])))
     for line in report.get("warnings") or []:
         rows.append(("warning", line))
     for view, db in (report.get("held_out_psnr") or {}).items():

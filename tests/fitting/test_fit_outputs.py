@@ -36,6 +36,20 @@ def test_the_page_exists_while_interrupted_and_after_resume_with_the_final_figur
     rmse = report["params"]["roughness"]["rmse_seen"]
     assert f"{rmse:.4f}" in page, "the page shows the report's final map error"
     assert {"renders/view_00.png", "truth/roughness.png", "error/roughness.png"} <= links
+    # The release is on by default: the page says which branch the views kept.
+    assert re.search(r"roughness: release</th><td>(decayed|released) kept \(the released map rendered", page)
+
+
+def test_the_release_line_says_which_branch_was_kept_and_by_how_much():
+    from fitting.outputs import release_text
+
+    entry = {"kept": "released", "loss_released": 0.0116, "loss_decayed": 0.0146, "standard_error": 0.0012,
+             "at_step": 3629}
+    assert release_text(entry) == ("released kept (the released map rendered 20.5% better, 2.5 standard errors; "
+                                   "released at step 3629)")
+    assert release_text({"kept": "decayed", "loss_released": 0.101, "loss_decayed": 0.1,
+                         "standard_error": 0.0}) == "decayed kept (the released map rendered 1.0% worse)"
+    assert release_text({"kept": "decayed"}) == "decayed kept"
 
 
 @pytest.mark.parametrize("seconds,iterations,step_seconds,expected", [
