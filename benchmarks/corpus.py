@@ -365,6 +365,7 @@ def with_tutorial_from(data: dict, path: Path) -> dict:
     if budget != float(data["seconds_per_case"]):
         raise UsageError(f"--tutorial-from: {path}: its budget is {budget:g} s per case, the merged runs' "
                          f"{float(data['seconds_per_case']):g} s")
+    where = portable(str(Path(path).resolve()))
     cases = {}
     for name, record in data["cases"].items():
         if "params" not in record or record.get("baseline", {}).get("steps") is not None:
@@ -378,10 +379,8 @@ def with_tutorial_from(data: dict, path: Path) -> dict:
             base = number(theirs.get("params", {}).get(pname, {}).get("baseline_rmse"))
             ours = p.get("rmse_seen")
             params[pname] = dict(p, baseline_rmse=base, ratio=base / ours if base is not None and ours else None)
-        cases[name] = dict(record, params=params, baseline=dict(theirs["baseline"], source=portable(str(
-            Path(path).resolve()))))
-    return dict(data, cases=cases, tutorial_from={"file": portable(str(Path(path).resolve())),
-                                                  "command": source.get("command")})
+        cases[name] = dict(record, params=params, baseline=dict(theirs["baseline"], source=where))
+    return dict(data, cases=cases, tutorial_from={"file": where, "command": source.get("command")})
 
 
 def merge(paths: list[Path]) -> dict:

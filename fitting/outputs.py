@@ -287,7 +287,7 @@ def loss_chart(path: Path, history: list, level_changes: list = (), title: str =
 # ---------------------------------------------------------------- the page
 def release_text(entry: dict) -> str:
     """One line for a map's ``release`` record (fitting/release.py): which branch the views kept, and by how much
-    the released map rendered better than the decayed one (negative: worse)."""
+    the released map rendered better or worse than the decayed one."""
     decayed, released = entry.get("loss_decayed"), entry.get("loss_released")
     kept = f"{entry.get('kept', '?')} kept"
     if not decayed or released is None:

@@ -3,7 +3,7 @@
 The decay (``fit.detail_decay``, ``Latents.shrink_detail``) stops the walk of texels the views do not pull, but
 it pulls as hard on detail whose evidence is weak texel by texel and strong together: the course's metalness
 pattern kept 0.202 of error with it against 0.119 without (docs/fitting.md, "The decay takes detail the views do
-see"). To a texel's own gradient the two look alike; to the renders they do not. So, when asked, for the last
+see"). To a texel's own gradient the two look alike; to the renders they do not. So for the last
 ``fit.detail_release`` of the budget (the default: a quarter; 0: never) the fit runs as two branches: the
 *released* one, the fit's own latents with the decay off, where at the schedule's lowest rates a walk is slow and
 a pulled detail grows back; and the *decayed* one, a copy of the latents (Adam's moments and averages too) taken
