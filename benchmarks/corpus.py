@@ -107,6 +107,11 @@ def model_of(entry: dict):
     return value if isinstance(value, str) else None
 
 
+def ratio_of(baseline_rmse, ours):
+    """The tutorial loop's error over pbrfit's (how many times lower pbrfit's is), or None where either is missing."""
+    return baseline_rmse / ours if baseline_rmse is not None and ours else None
+
+
 def param_record(entry: dict, baseline_rmse) -> dict:
     """One fitted parameter's figures: pbrfit's from its report entry, the tutorial loop's final error."""
     start, ours = number(entry.get("rmse_initial")), number(entry.get("rmse_seen"))
@@ -121,7 +126,7 @@ def param_record(entry: dict, baseline_rmse) -> dict:
             "offset_invariant": bool(entry.get("offset_invariant")), "ladder": entry.get("ladder"),
             "map_level": entry.get("map_level"),
             "baseline_rmse": base,
-            "ratio": base / ours if base is not None and ours else None,
+            "ratio": ratio_of(base, ours),
             "above_start": bool(ours is not None and start is not None and ours > start)}
 
 
@@ -378,7 +383,7 @@ def with_tutorial_from(data: dict, path: Path) -> dict:
         for pname, p in record["params"].items():
             base = number(theirs.get("params", {}).get(pname, {}).get("baseline_rmse"))
             ours = p.get("rmse_seen")
-            params[pname] = dict(p, baseline_rmse=base, ratio=base / ours if base is not None and ours else None)
+            params[pname] = dict(p, baseline_rmse=base, ratio=ratio_of(base, ours))
         cases[name] = dict(record, params=params, baseline=dict(theirs["baseline"], source=where))
     return dict(data, cases=cases, tutorial_from={"file": where, "command": source.get("command")})
 
@@ -441,7 +446,7 @@ def _reanalysed(params: dict, after: dict) -> dict:
     for name, p in params.items():
         p = dict(p, **{k: v for k, v in after.get(name, {}).items() if k != "regions"})
         ours, base, start = p["rmse_seen"], p["baseline_rmse"], p["rmse_initial"]
-        p.update(ratio=base / ours if base is not None and ours else None,
+        p.update(ratio=ratio_of(base, ours),
                  above_start=bool(ours is not None and start is not None and ours > start))
         out[name] = p
     return out
