@@ -233,12 +233,15 @@ class IslandAtlas:
     # ------------------------------------------------------------ Dr.Jit
     def to_fine(self, tensor):
         """A Dr.Jit (h, w, C) tensor upsampled to the finest level within islands (differentiable: gathers,
-        whose adjoint is a scatter-add); the finest level itself is returned as it is."""
+        whose adjoint is a scatter-add); the finest level itself, and a grid at least as fine (a region model's
+        answer lives on its partition's grid, often finer than the ladder's last level), are returned as they
+        are: resampling those to the finest level would point-sample them (measured: a region model judged at
+        32² where it had been refitted at 256², on WaterBottle: docs/fitting.md, "Maps that respect the atlas")."""
         import drjit as dr
         import mitsuba as mi
 
         h, w, channels = (int(s) for s in tensor.shape)
-        if (h, w) == self.fine_shape:
+        if h >= self.fine_shape[0] and w >= self.fine_shape[1]:
             return tensor
         key = (h, w)
         if key not in self._jit:

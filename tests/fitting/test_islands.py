@@ -196,6 +196,13 @@ def test_finest_level_passes_through(atlas):
     assert atlas.to_fine(x) is x
 
 
+def test_a_grid_finer_than_the_atlas_passes_through(atlas):
+    # A region model's answer lives on its partition's grid, finer than the ladder's last level: brought "up"
+    # to the finest level it would be point-sampled, and judged at a resolution it was not refitted at.
+    x = mi.TensorXf(np.random.default_rng(0).random((4 * FINE, 4 * FINE, 2)).astype(np.float32))
+    assert atlas.to_fine(x) is x
+
+
 # ---------------------------------------------------------------- a fit
 def test_fit_on_an_atlas_mesh_renders_coarse_levels_within_islands(tmp_path):
     sphere = AtlasSphere(patches=1, gutter=0.12, quads=2, seed=1)  # 6 islands on a 3 x 3 grid
@@ -240,6 +247,26 @@ def test_problem_gives_an_atlas_map_its_islands_and_renders_coarse_levels_at_the
     render_loss(problem, latents, [0, 1], 2, 0, 0, losses.l2)
     assert tuple(problem.params[fp.key].shape)[:2] == fp.islands.fine_shape, "a coarse level is put at the finest"
     assert np.any(dr.grad(latents.latent(fp.key)).numpy() != 0), "the gradient reaches the coarse latent"
+
+
+def test_an_answer_finer_than_the_atlas_is_put_at_its_own_grid():
+    # What the judge renders for a region model (``Problem.put_physical``) must be the texture the refit
+    # optimised (``FittedParam.scene_value`` at the partition's grid), not its samples at the ladder's finest.
+    from fitting.problem import Problem
+    from scenes.images import bitmap_texture
+
+    sphere = AtlasSphere(patches=1, gutter=0.12, quads=2, seed=1)
+    bsdf = {"type": "principled", "roughness": bitmap_texture(np.full((64, 64, 1), 0.4, np.float32), "linear", 1)}
+    problem = Problem.build(make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=2,
+                                        start_resolution=4, max_resolution=16, islands=True))
+    fp = problem.fitted[0]
+    assert fp.islands is not None and fp.islands.fine_shape == (16, 16)
+    stripes = np.zeros((64, 64, 1))
+    stripes[:, ::2] = 1.0  # detail that sampling at 16² would alias to a constant
+    problem.put_physical({fp.key: stripes})
+    put = np.asarray(problem.params[fp.key].numpy())
+    assert put.shape[:2] == (64, 64)
+    assert np.allclose(put, stripes)
 
 
 def test_the_switch_must_be_a_boolean():
