@@ -209,9 +209,11 @@ class FitSettings:
     divergence_factor: float = 20.0
     #: Resolution at which map errors are measured (None: the finest fitted resolution).
     metric_resolution: int | None = None
-    #: Resample and render maps within their meshes' UV islands (fitting/islands.py). Off by default: measured
-    #: better on WaterBottle but worse on the atlas case's roughness (docs/fitting.md).
-    islands: bool = False
+    #: Resample and render maps within their meshes' UV islands (fitting/islands.py), so that no coarse level blends
+    #: two islands' texels. On by default since a region model is judged at its own grid (measured on the corpus's
+    #: seven cases with several islands: docs/fitting.md, "Maps that respect the atlas"); a map of one island is
+    #: fitted as before either way.
+    islands: bool = True
     #: Start the colour parameters from the targets (fitting/colour_start.py): a few majorise-minimise steps of
     #: the least squares in them, the others at their start. Measured on TwoSidedPlane's joint fit (docs/fitting.md).
     colour_start: bool = True

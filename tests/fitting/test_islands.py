@@ -238,8 +238,8 @@ def test_problem_gives_an_atlas_map_its_islands_and_renders_coarse_levels_at_the
         return make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=2,
                            start_resolution=4, max_resolution=16, **options)
 
-    assert Problem.build(config()).fitted[0].islands is None, "off by default (docs/fitting.md)"
-    problem = Problem.build(config(islands=True))
+    assert Problem.build(config(islands=False)).fitted[0].islands is None, "off: the plain resampling"
+    problem = Problem.build(config())
     fp = problem.fitted[0]
     assert fp.islands is not None and fp.islands.count == 6
     latents = Latents(problem.fitted, 0.8, 0.99)
