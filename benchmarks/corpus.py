@@ -350,6 +350,36 @@ def write_chart(results: Path, data: dict):
     chart(data["cases"], results / "corpus.png", note, title)
 
 
+#: Fit-table fields that are the case's or the budget's, not the method's.
+NOT_METHOD = ("params", "seconds", "iterations", "progress")
+
+
+def method_settings(options: dict | None) -> dict:
+    """Every method field of the fit table as this run fits with it: this code's defaults with ``options`` over
+    them. Recorded with a run (``method``) so that a merge compares what the runs fitted with, not only the options
+    they named: a default that changes between two runs changes the method though neither named it."""
+    from fitting.config import FitSettings
+
+    settings = {f.name: f.default for f in dataclasses.fields(FitSettings)
+                if f.name not in NOT_METHOD and f.default is not dataclasses.MISSING}
+    settings.update(options or {})
+    return settings
+
+
+def code_version() -> str | None:
+    """The checkout's commit (``-dirty`` with uncommitted changes to tracked files), or None outside a git checkout."""
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("-dirty" if dirty else "") if commit else None
+
+
 def beyond_defaults(method: dict | None) -> dict:
     """The options of ``method`` that differ from the fit table's defaults of this code (a variant run before a
     default changed to its value is a run at the defaults now)."""
@@ -392,7 +422,9 @@ def merge(paths: list[Path]) -> dict:
     """One record from several runs' ``corpus.json`` (a protocol too long for one sitting run in parts), in order:
     a case in several runs is taken from the last, and a record of ``benchmarks/corpus_reanalyse.py`` (the same
     fits analysed again) replaces the figures it gives (model, errors, identifiable fraction, calibration) of the
-    cases merged before it. The runs must share their budget per case; the cases come in the corpus's order, each
+    cases merged before it. The runs must share their budget per case and the settings they fitted with (``method``,
+    recorded by every run since; older records, which hold only the options they named, merge only among
+    themselves); the cases come in the corpus's order, each
     with the command that measured it (``command``) and the one that analysed it again (``analysis``), and
     ``merged_from`` names every source."""
     sources, cases, budgets = [], {}, {}
@@ -421,9 +453,25 @@ def merge(paths: list[Path]) -> dict:
                          + ", ".join(f"{path}: {seconds:g} s" for path, seconds in budgets.items()) + ")")
     if not budgets:
         raise UsageError("--merge: no corpus run among the files, only reanalyses")
-    # A merge never mixes variants of the method: the headline's runs are all at the defaults.
+    # A merge never mixes variants of the method: the headline's runs are all at the defaults. Runs that record
+    # their settings (``method``) are compared by them; older records only by the options they named, which hides
+    # a default changed between them, so the two kinds do not mix.
+    runs_of = [(path, data) for path, data in sources if path in budgets]
+    recorded = [path for path, data in runs_of if "method" in data]
+    if recorded and len(recorded) < len(runs_of):
+        older = next(path for path, data in runs_of if "method" not in data)
+        raise UsageError(f"--merge: {recorded[0]} records the settings it fitted with and {older} does not (a run "
+                         "from before they were recorded, whose defaults may differ): rerun it with this code")
+    if recorded:
+        settings = {path: data["method"] for path, data in runs_of}
+        first_path, first = next(iter(settings.items()))
+        for path, theirs in settings.items():
+            differ = sorted(k for k in set(first) | set(theirs) if first.get(k) != theirs.get(k))
+            if differ:
+                raise UsageError(f"--merge: the runs fit with different settings ({first_path} against {path}: "
+                                 + ", ".join(f"{k} = {first.get(k)!r} / {theirs.get(k)!r}" for k in differ) + ")")
     methods = {path: (sources_data.get("method_options") or {}) for path, sources_data in sources if path in budgets}
-    if len({json.dumps(m, sort_keys=True) for m in methods.values()}) > 1:
+    if not recorded and len({json.dumps(m, sort_keys=True) for m in methods.values()}) > 1:
         raise UsageError("--merge: the runs fit with different method options ("
                          + ", ".join(f"{path}: {m or 'the defaults'}" for path, m in methods.items()) + ")")
     order = list(corpus_cases.cases())
@@ -437,7 +485,9 @@ def merge(paths: list[Path]) -> dict:
             "seconds_per_case": next(iter(budgets.values())),
             "full_budget": runs[0].get("full_budget", corpus_cases.SECONDS), "targets": TARGETS,
             "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered,
-            **({"method_options": next(iter(methods.values()))} if any(methods.values()) else {})}
+            **({"method_options": next(iter(methods.values()))} if any(methods.values()) else {}),
+            **({"method": runs_of[0][1]["method"]} if recorded else {}),
+            **({"commit": commits} if (commits := sorted({d["commit"] for _, d in runs_of if d.get("commit")})) else {})}
 
 
 def _reanalysed(params: dict, after: dict) -> dict:
@@ -539,7 +589,7 @@ def main(argv=None) -> int:
     records, skipped = {}, []
     data = {"benchmark": "corpus", "command": command, "machine": machine, "mitsuba": mi.__version__,
             "seconds_per_case": seconds, "full_budget": corpus_cases.SECONDS, "targets": TARGETS,
-            "skipped": skipped, "cases": records}
+            "skipped": skipped, "cases": records, "method": method_settings(args.method), "commit": code_version()}
     if args.method:
         data["method_options"] = args.method
     for name in names:

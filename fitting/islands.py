@@ -27,7 +27,7 @@ resamples within them:
   renders the map at the finest level's resolution, where no coarse texel is
   blended across islands by the renderer's lookup.
 
-The fit uses it where ``fit.islands`` is true (off by default: measured mixed, docs/fitting.md). A
+The fit uses it where ``fit.islands`` is true (the default; measured on the corpus: docs/fitting.md). A
 map with one island (a plane, a sphere primitive, a mesh without UVs) gets no atlas (``atlas_for``
 returns None) and keeps the plain resampling.
 """

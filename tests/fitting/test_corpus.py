@@ -208,3 +208,34 @@ def test_a_method_variant_is_set_for_every_case_alike_and_a_bad_one_named():
                       ("params=['x']", "the case's or the budget's"), ("detail_release=[1", "not a TOML value")):
         with pytest.raises(bench.UsageError, match=says):
             bench.parse(["--fit", bad])
+
+
+def test_a_run_records_the_settings_it_fitted_with_and_a_merge_compares_them(tmp_path):
+    import json
+
+    from benchmarks import corpus as runner
+    from fitting.config import FitSettings
+
+    settings = runner.method_settings({"islands": False})
+    assert settings["islands"] is False and settings["detail_release"] == FitSettings().detail_release
+    assert not set(runner.NOT_METHOD) & set(settings), "the budget and the case's params are not the method's"
+    json.dumps(settings)  # it goes into the record as it is
+
+    def run(name, method, commit):
+        path = _run_record(tmp_path / name, 120.0, {"dark": 1})
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), method=method, commit=commit)))
+        return path
+
+    a = run("a.json", runner.method_settings(None), "abc")
+    b = run("b.json", runner.method_settings(None), "def")
+    merged = runner.merge([a, b])
+    assert merged["method"] == runner.method_settings(None) and merged["commit"] == ["abc", "def"]
+    # Neither run named an option, but a default differs between them: a different method.
+    changed = run("c.json", dict(runner.method_settings(None), islands=not FitSettings().islands), "ghi")
+    with pytest.raises(runner.UsageError, match=r"different settings \(.*a\.json against .*c\.json: islands = "):
+        runner.merge([a, changed])
+    # A record from before the settings were recorded cannot be shown to match one that records them.
+    old = _run_record(tmp_path / "old.json", 120.0, {"atlas": 1})
+    with pytest.raises(runner.UsageError, match=r"a\.json records the settings .*/old\.json does not"):
+        runner.merge([a, old])
+    assert "method" not in runner.merge([old, old])
