@@ -19,14 +19,17 @@ and tutorial errors).
     python benchmarks/corpus.py [--cases atlas,dark,...] [--seconds 20] [--out benchmarks/out/corpus]
                                 [--results docs/results] [--list]
     python benchmarks/corpus.py --merge A/corpus.json R/reanalysed.json B/corpus.json [--results docs/results]
-                                [--tutorial-from D/corpus.json]
+                                [--tutorial-from D/corpus.json] [--unaffected islands]
 
 ``--merge`` joins runs made in parts (the whole protocol at 120 s is about two and a half hours on a 2-core
 machine) into one record and chart: the cases in the corpus's order, each with the command that measured it; a
 reanalysis record (``benchmarks/corpus_reanalyse.py``) in the list applies to the runs before it. Runs of a
 variant made without the tutorial loop (``--no-tutorial``) take its figures from ``--tutorial-from``, a run of
 the same cases at the same budget that has them (the loop does not depend on the method's options); the record
-and the chart say where they came from.
+and the chart say where they came from. ``--unaffected islands`` lets the runs differ in ``fit.islands`` where it
+cannot change a case: every case whose fitted maps lie on several UV islands must come from runs of one variant,
+whose settings the record takes; the others, each checked from its scene to have one island per map, are listed in
+the record's ``unaffected``.
 
 A case whose asset is absent is skipped with a note; a case that fails is recorded with its one-line
 error and the run goes on.
@@ -344,6 +347,10 @@ def write_chart(results: Path, data: dict):
         note += "; the tutorial loop not run"
     elif data.get("tutorial_from"):
         note += f"\nthe tutorial loop at {data['seconds_per_case']:g} s from {Path(data['tutorial_from']['file']).name}"
+    for option, what in (data.get("unaffected") or {}).items():
+        if what.get("cases"):
+            note += (f"\n{len(what['cases'])} cases from runs of another fit.{option}, which cannot change them "
+                     f"({what['why']})")
     method = beyond_defaults(data.get("method_options"))
     title = ("every case with the method's defaults" if not method else
              "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
@@ -418,7 +425,12 @@ def with_tutorial_from(data: dict, path: Path) -> dict:
     return dict(data, cases=cases, tutorial_from={"file": where, "command": source.get("command")})
 
 
-def merge(paths: list[Path]) -> dict:
+#: Method options a merge may let differ between runs (``--unaffected``), each with what shows that a case is
+#: fitted alike either way: fit.islands leaves a map whose meshes form one UV island to the plain resampling.
+UNAFFECTED = {"islands": "every fitted map of the case lies on one UV island"}
+
+
+def merge(paths: list[Path], unaffected: tuple = ()) -> dict:
     """One record from several runs' ``corpus.json`` (a protocol too long for one sitting run in parts), in order:
     a case in several runs is taken from the last, and a record of ``benchmarks/corpus_reanalyse.py`` (the same
     fits analysed again) replaces the figures it gives (model, errors, identifiable fraction, calibration) of the
@@ -426,8 +438,12 @@ def merge(paths: list[Path]) -> dict:
     recorded by every run since; older records, which hold only the options they named, merge only among
     themselves); the cases come in the corpus's order, each
     with the command that measured it (``command``) and the one that analysed it again (``analysis``), and
-    ``merged_from`` names every source."""
-    sources, cases, budgets = [], {}, {}
+    ``merged_from`` names every source.
+
+    ``unaffected`` names options of ``UNAFFECTED`` in which the runs may differ: the cases they would change must
+    then all come from runs of one variant, whose settings the record takes, and the record's ``unaffected``
+    lists the cases taken from the other runs, checked from each case's scene to be fitted alike either way."""
+    sources, cases, budgets, source_of = [], {}, {}, {}
     for path in map(Path, paths):
         try:
             data = json.loads(path.read_text())
@@ -442,6 +458,7 @@ def merge(paths: list[Path]) -> dict:
             # A merged record's cases keep the command that measured each (a run's take the run's).
             cases.update({name: dict(record, command=record.get("command") or data.get("command"))
                           for name, record in records.items()})
+            source_of.update({name: path for name in records})
             continue
         for name, done in records.items():
             if name not in cases:
@@ -453,27 +470,8 @@ def merge(paths: list[Path]) -> dict:
                          + ", ".join(f"{path}: {seconds:g} s" for path, seconds in budgets.items()) + ")")
     if not budgets:
         raise UsageError("--merge: no corpus run among the files, only reanalyses")
-    # A merge never mixes variants of the method: the headline's runs are all at the defaults. Runs that record
-    # their settings (``method``) are compared by them; older records only by the options they named, which hides
-    # a default changed between them, so the two kinds do not mix.
     runs_of = [(path, data) for path, data in sources if path in budgets]
-    recorded = [path for path, data in runs_of if "method" in data]
-    if recorded and len(recorded) < len(runs_of):
-        older = next(path for path, data in runs_of if "method" not in data)
-        raise UsageError(f"--merge: {recorded[0]} records the settings it fitted with and {older} does not (a run "
-                         "from before they were recorded, whose defaults may differ): rerun it with this code")
-    if recorded:
-        settings = {path: data["method"] for path, data in runs_of}
-        first_path, first = next(iter(settings.items()))
-        for path, theirs in settings.items():
-            differ = sorted(k for k in set(first) | set(theirs) if first.get(k) != theirs.get(k))
-            if differ:
-                raise UsageError(f"--merge: the runs fit with different settings ({first_path} against {path}: "
-                                 + ", ".join(f"{k} = {first.get(k)!r} / {theirs.get(k)!r}" for k in differ) + ")")
-    methods = {path: (sources_data.get("method_options") or {}) for path, sources_data in sources if path in budgets}
-    if not recorded and len({json.dumps(m, sort_keys=True) for m in methods.values()}) > 1:
-        raise UsageError("--merge: the runs fit with different method options ("
-                         + ", ".join(f"{path}: {m or 'the defaults'}" for path, m in methods.items()) + ")")
+    method_record = _merged_method(runs_of, source_of, unaffected)
     order = list(corpus_cases.cases())
     ordered = {name: cases[name] for name in sorted(cases, key=lambda n: order.index(n) if n in order else len(order))}
     runs = [data for path, data in sources if path in budgets]
@@ -485,9 +483,83 @@ def merge(paths: list[Path]) -> dict:
             "seconds_per_case": next(iter(budgets.values())),
             "full_budget": runs[0].get("full_budget", corpus_cases.SECONDS), "targets": TARGETS,
             "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered,
-            **({"method_options": next(iter(methods.values()))} if any(methods.values()) else {}),
-            **({"method": runs_of[0][1]["method"]} if recorded else {}),
+            **method_record,
             **({"commit": commits} if (commits := sorted({d["commit"] for _, d in runs_of if d.get("commit")})) else {})}
+
+
+def _merged_method(runs_of: list, source_of: dict, unaffected: tuple) -> dict:
+    """The merged record's method fields (``method_options``, ``method``, ``unaffected``) from its runs, or a
+    ``UsageError`` where the runs fit with different methods (see ``merge``)."""
+    for name in unaffected:
+        if name not in UNAFFECTED:
+            raise UsageError(f"--unaffected {name}: not an option a merge can check (known: {', '.join(UNAFFECTED)})")
+    # Runs that record their settings (``method``) are compared by them; older records only by the options they
+    # named, which hides a default changed between them, so the two kinds do not mix.
+    recorded = [path for path, data in runs_of if "method" in data]
+    if recorded and len(recorded) < len(runs_of):
+        older = next(path for path, data in runs_of if "method" not in data)
+        raise UsageError(f"--merge: {recorded[0]} records the settings it fitted with and {older} does not (a run "
+                         "from before they were recorded, whose defaults may differ): rerun it with this code")
+    field = "method" if recorded else "method_options"
+    variant = {path: dict(data.get(field) or {}) for path, data in runs_of}
+
+    def differ(a: dict, b: dict, ignore=()) -> list:
+        return sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
+
+    def describe(a: dict, b: dict, keys) -> str:
+        def shown(options, k):
+            return repr(options[k]) if k in options else "the default"
+
+        return ", ".join(f"{k} = {shown(a, k)} / {shown(b, k)}" for k in keys)
+
+    first_path, first = runs_of[0][0], variant[runs_of[0][0]]
+    if not unaffected:
+        for path, theirs in variant.items():
+            if keys := differ(first, theirs):
+                raise UsageError(f"--merge: the runs fit with different {'settings' if recorded else 'method options'}"
+                                 f" ({first_path} against {path}: {describe(first, theirs, keys)})")
+        chosen, others = first, []
+    else:
+        # The cases the options could change come from runs of one variant (older records: the same named
+        # options; a default changed between them is not seen, which is why every other case is listed).
+        touched = {name: path for name, path in source_of.items() if _affected(name, unaffected)}
+        if len({json.dumps(variant[path], sort_keys=True) for path in touched.values()}) > 1:
+            raise UsageError(f"--merge: the cases {', '.join(sorted(touched))} would change with "
+                             f"{', '.join(unaffected)} and come from runs of different variants")
+        home = touched[next(iter(touched))] if touched else first_path
+        chosen = variant[home]
+        # Older records name options against the defaults of their day: compare what differs from today's.
+        compare = (lambda options: options) if recorded else beyond_defaults
+        for path, theirs in variant.items():
+            if keys := differ(compare(chosen), compare(theirs), ignore=unaffected):
+                raise UsageError(f"--merge: the runs fit with different {'settings' if recorded else 'method options'}"
+                                 f" beyond {', '.join(unaffected)} ({home} against {path}: "
+                                 f"{describe(chosen, theirs, keys)})")
+        others = sorted(name for name, path in source_of.items() if path not in set(touched.values()))
+    out = {}
+    if recorded:
+        out["method"] = chosen
+    elif chosen:
+        out["method_options"] = chosen
+    if unaffected:
+        out["unaffected"] = {name: {"why": UNAFFECTED[name], "cases": others} for name in unaffected}
+    return out
+
+
+def _affected(case: str, options: tuple) -> bool:
+    """Whether ``options`` (names of ``UNAFFECTED``) could change how ``case`` is fitted, from its scene."""
+    from fitting import config_from_dict
+    from fitting.problem import uv_island_counts
+
+    build = corpus_cases.cases().get(case)
+    spec = build() if build else None
+    if spec is None:
+        raise UsageError(f"--unaffected: case {case!r} cannot be built here (not in the corpus, or its asset is "
+                         "absent), so whether it is affected cannot be checked")
+    if "islands" in options:
+        table = {name: dict(value) for name, value in spec["config"].items()}
+        return max(uv_island_counts(config_from_dict(table)).values(), default=1) > 1
+    return True
 
 
 def _reanalysed(params: dict, after: dict) -> dict:
@@ -538,6 +610,10 @@ def parse(argv):
     parser.add_argument("--merge", nargs="+", metavar="JSON", help="write one corpus.json and corpus.png from "
                         "earlier runs' records, in order (a case in several, from the last; a corpus_reanalyse.py "
                         "record replaces the figures of the cases merged before it) and print its table; fits nothing")
+    parser.add_argument("--unaffected", action="append", default=[], metavar="OPTION",
+                        help="with --merge: a method option the runs may differ in, where it cannot change the cases "
+                        f"taken from the other variant ({'; '.join(f'{k}: {v}' for k, v in UNAFFECTED.items())}; "
+                        "checked from each case's scene)")
     parser.add_argument("--tutorial-from", metavar="JSON", help="with --merge: the tutorial loop's figures of the "
                         "cases run without it (--no-tutorial), from this run of the same cases and budget")
     parser.add_argument("--fit", action="append", default=[], metavar="NAME=VALUE",
@@ -549,6 +625,8 @@ def parse(argv):
     args.method = method_options(args.fit)
     if args.tutorial_from and not args.merge:
         raise UsageError("--tutorial-from: only with --merge (a run of its own measures the loop)")
+    if args.unaffected and not args.merge:
+        raise UsageError("--unaffected: only with --merge (a run fits every case with one method)")
     if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
         raise UsageError(f"--seconds: must be a positive number of seconds, got {args.seconds:g}")
     return args
@@ -563,7 +641,7 @@ def main(argv=None) -> int:
         return 2
     if args.merge:
         try:
-            data = merge([Path(p) for p in args.merge])
+            data = merge([Path(p) for p in args.merge], tuple(args.unaffected))
             if args.tutorial_from:
                 data = with_tutorial_from(data, Path(args.tutorial_from))
         except UsageError as error:

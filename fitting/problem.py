@@ -26,7 +26,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .config import ConfigError, FitConfig
-from .islands import atlas_for
+from .islands import atlas_for, mesh_uv_triangles, triangle_islands
 from .metrics import map_rmse, resolved_mask
 from .params import FittedParam, build_params, check_start_values, fittable_keys, resolve
 from .resample import choose_finest, ladder, level_shape, resize
@@ -46,6 +46,21 @@ def targets_digest(images: list) -> str:
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()[:32]
+
+
+def uv_island_counts(config: FitConfig) -> dict[str, int]:
+    """Per fitted texture of ``config`` (by the name a report gives it): how many UV islands the meshes that carry
+    it form, from the scene alone (nothing is rendered). 1 for a single island, a primitive or meshes without
+    UVs: a map that ``fit.islands`` leaves to the plain resampling (``atlas_for``), fitted alike with it on or off.
+    Islands are counted from the triangles, so one too small to hold a texel still counts (an upper bound on the
+    report's ``uv_islands``)."""
+    scene = load_scene(config)
+    counts = {}
+    for fp in build_params(config.fit, mi.traverse(scene), config.source):
+        if fp.value_type == "tensor":
+            islands = triangle_islands(mesh_uv_triangles(shapes_for_key(scene, fp.key)))
+            counts[fp.name] = max(counts.get(fp.name, 1), len(np.unique(islands)))
+    return counts
 
 
 @dataclass

@@ -89,7 +89,7 @@ def test_runs_made_in_parts_merge_in_the_corpus_order_the_last_run_winning(tmp_p
     # A variant of the method merges with runs of the same variant only, and the merge says which it was.
     variant = tmp_path / "d.json"
     variant.write_text(json.dumps(dict(json.loads(second.read_text()), method_options={"detail_release": 0.25})))
-    with pytest.raises(runner.UsageError, match=r"different method options .*the defaults"):
+    with pytest.raises(runner.UsageError, match=r"different method options .*detail_release = the default / 0\.25"):
         runner.merge([first, variant])
     assert "method_options" not in merged
     assert runner.merge([variant, variant])["method_options"] == {"detail_release": 0.25}
@@ -239,3 +239,44 @@ def test_a_run_records_the_settings_it_fitted_with_and_a_merge_compares_them(tmp
     with pytest.raises(runner.UsageError, match=r"a\.json records the settings .*/old\.json does not"):
         runner.merge([a, old])
     assert "method" not in runner.merge([old, old])
+
+
+def test_a_merge_lets_runs_differ_in_islands_only_where_the_cases_have_one_uv_island(tmp_path):
+    import json
+
+    from benchmarks import corpus as runner
+
+    def run(name, cases, options):
+        path = _run_record(tmp_path / name, 120.0, cases)
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), method_options=options)))
+        return path
+
+    # ``dark`` (a sphere primitive: one island) from a run of another variant; ``atlas`` (54 islands) from one.
+    old = run("old.json", {"dark": 1, "piecewise": 1}, {"islands": False})
+    new = run("new.json", {"atlas": 2}, {})
+    with pytest.raises(runner.UsageError, match=r"different method options"):
+        runner.merge([old, new])
+    merged = runner.merge([old, new], ("islands",))
+    assert list(merged["cases"]) == ["atlas", "dark", "piecewise"] and "method_options" not in merged
+    assert merged["unaffected"]["islands"]["cases"] == ["dark", "piecewise"]
+    runner.write_chart(tmp_path, merged)
+    # The runs still may not differ in anything else.
+    other = run("other.json", {"dark": 4}, {"islands": False, "detail_decay": 0.5})
+    with pytest.raises(runner.UsageError, match=r"beyond islands .*detail_decay"):
+        runner.merge([other, new], ("islands",))
+    with pytest.raises(runner.UsageError, match=r"--unaffected seed: not an option a merge can check"):
+        runner.merge([old, new], ("seed",))
+
+
+def test_a_merge_refuses_cases_with_several_islands_from_two_variants(tmp_path):
+    import json
+
+    from benchmarks import corpus as runner
+
+    if runner.corpus_cases.cases()["waterbottle_sky"]() is None:
+        pytest.skip("the shared WaterBottle asset is absent")
+    one = _run_record(tmp_path / "one.json", 120.0, {"atlas": 1, "dark": 1})
+    one.write_text(json.dumps(dict(json.loads(one.read_text()), method_options={"islands": False})))
+    two = _run_record(tmp_path / "two.json", 120.0, {"waterbottle_sky": 1})
+    with pytest.raises(runner.UsageError, match=r"the cases atlas, waterbottle_sky would change with islands"):
+        runner.merge([one, two], ("islands",))
