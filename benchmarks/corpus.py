@@ -474,7 +474,7 @@ def merge(paths: list[Path], unaffected: tuple = ()) -> dict:
     method_record = _merged_method(runs_of, source_of, unaffected)
     order = list(corpus_cases.cases())
     ordered = {name: cases[name] for name in sorted(cases, key=lambda n: order.index(n) if n in order else len(order))}
-    runs = [data for path, data in sources if path in budgets]
+    runs = [data for _, data in runs_of]
     machines = sorted({data.get("machine", "?") for data in runs})
     return {"benchmark": "corpus", "command": [data.get("command") for data in runs],
             "merged_from": [{"file": portable(str(path.resolve())), "command": data.get("command"),
@@ -512,30 +512,24 @@ def _merged_method(runs_of: list, source_of: dict, unaffected: tuple) -> dict:
 
         return ", ".join(f"{k} = {shown(a, k)} / {shown(b, k)}" for k in keys)
 
-    first_path, first = runs_of[0][0], variant[runs_of[0][0]]
-    if not unaffected:
-        for path, theirs in variant.items():
-            if keys := differ(first, theirs):
-                raise UsageError(f"--merge: the runs fit with different {'settings' if recorded else 'method options'}"
-                                 f" ({first_path} against {path}: {describe(first, theirs, keys)})")
-        chosen, others = first, []
-    else:
+    touched, home, compare = {}, runs_of[0][0], (lambda options: options)
+    if unaffected:
         # The cases the options could change come from runs of one variant (older records: the same named
         # options; a default changed between them is not seen, which is why every other case is listed).
         touched = {name: path for name, path in source_of.items() if _affected(name, unaffected)}
         if len({json.dumps(variant[path], sort_keys=True) for path in touched.values()}) > 1:
             raise UsageError(f"--merge: the cases {', '.join(sorted(touched))} would change with "
                              f"{', '.join(unaffected)} and come from runs of different variants")
-        home = touched[next(iter(touched))] if touched else first_path
-        chosen = variant[home]
-        # Older records name options against the defaults of their day: compare what differs from today's.
-        compare = (lambda options: options) if recorded else beyond_defaults
-        for path, theirs in variant.items():
-            if keys := differ(compare(chosen), compare(theirs), ignore=unaffected):
-                raise UsageError(f"--merge: the runs fit with different {'settings' if recorded else 'method options'}"
-                                 f" beyond {', '.join(unaffected)} ({home} against {path}: "
-                                 f"{describe(chosen, theirs, keys)})")
-        others = sorted(name for name, path in source_of.items() if path not in set(touched.values()))
+        home = touched[next(iter(touched))] if touched else home
+        if not recorded:  # older records name options against the defaults of their day: compare today's
+            compare = beyond_defaults
+    chosen = variant[home]
+    for path, theirs in variant.items():
+        if keys := differ(compare(chosen), compare(theirs), ignore=unaffected):
+            beyond = f" beyond {', '.join(unaffected)}" if unaffected else ""
+            raise UsageError(f"--merge: the runs fit with different {'settings' if recorded else 'method options'}"
+                             f"{beyond} ({home} against {path}: {describe(chosen, theirs, keys)})")
+    others = sorted(name for name, path in source_of.items() if path not in set(touched.values()))
     out = {}
     if recorded:
         out["method"] = chosen
