@@ -357,8 +357,9 @@ def write_chart(results: Path, data: dict):
     chart(data["cases"], results / "corpus.png", note, title)
 
 
-#: Fit-table fields that are the case's or the budget's, not the method's.
-NOT_METHOD = ("params", "seconds", "iterations", "progress")
+#: Fit-table fields that are the case's (what it fits, from where, within which ranges) or the budget's, not the
+#: method's.
+NOT_METHOD = ("params", "init", "ranges", "seconds", "iterations", "progress")
 
 
 def method_settings(options: dict | None) -> dict:
@@ -367,8 +368,8 @@ def method_settings(options: dict | None) -> dict:
     they named: a default that changes between two runs changes the method though neither named it."""
     from fitting.config import FitSettings
 
-    settings = {f.name: f.default for f in dataclasses.fields(FitSettings)
-                if f.name not in NOT_METHOD and f.default is not dataclasses.MISSING}
+    settings = {f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default
+                for f in dataclasses.fields(FitSettings) if f.name not in NOT_METHOD}
     settings.update(options or {})
     return settings
 
