@@ -144,6 +144,9 @@ class FitRun:
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
         self.noise_factor = {}  # key -> its pixels' noise against the mean pixel's, by information (uncertainty.py)
+        # key -> [per channel] the factors on its variance as one value: its material's others moved as wholes, and
+        # those and their maps scaled (uncertainty.py)
+        self.whole_coupling, self.relative_coupling = {}, {}
         self.analysis_error = None
         self.analysis_notes = []
         #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
@@ -241,6 +244,10 @@ class FitRun:
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
         self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
         self.noise_factor = dict(found.noise_factor or {})
+        self.whole_coupling = {key: [float(x) for x in np.ravel(value)]
+                               for key, value in (found.whole_inflation or {}).items()}
+        self.relative_coupling = {key: [float(x) for x in np.ravel(value)]
+                                  for key, value in (found.relative_inflation or {}).items()}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or [])
@@ -437,6 +444,10 @@ class FitRun:
                     entry["neighbour_correlation_median"] = self.correlation[fp.key]
                 if fp.key in self.noise_factor:
                     entry["noise_factor"] = self.noise_factor[fp.key]
+                if fp.key in self.whole_coupling:
+                    entry["whole_coupling_factor"] = self.whole_coupling[fp.key]
+                if fp.key in self.relative_coupling:
+                    entry["relative_coupling_factor"] = self.relative_coupling[fp.key]
                 if fp.name in self.release:
                     entry["release"] = dict(self.release[fp.name], at_step=state.released_at)
                 warning = warning_for(fp, entry)

@@ -57,6 +57,17 @@ forward-mode directions (``fitting.forward``); where Dr.Jit refuses those render
 gradient-tracking values), it comes from the random probes instead, with a line in ``Uncertainty.notes`` (and
 so in the report's warnings) saying so.
 
+Moving the others as wholes is not every way they trade with one value: a metallic made larger darkens each
+texel's diffuse by a share of that texel's own base colour, which the base colour scaled up by the same share gives
+back, and where the base colour varies, moving all its texels alike does not. So one value's sigma is also coupled
+with its material's maps *scaled* (every texel moved by its own value; ``WholeTrades``), from exact tangent images
+of those directions and of the wholes (the product of two independent renders per entry, no probes), and takes the
+larger of the two factors (``relative_inflation``). Only one value's sigma: a region's floor
+(``coupled_whole_variance``) keeps the wholes' factor, as its texels carry their cells' trades in their own sigma.
+Measured on TwoSidedPlane with its base colour unknown (docs/fitting.md, "A constant beside a map"): its metallic
+constant, 0.0107 off the truth with a sigma of 0.0035 (no texel within 2 sigma), gets the factor's cap, 25, from
+the base colour scaled (1.09 from the wholes alone), and a sigma of 0.0055 (every texel within 2 sigma).
+
 Between neighbouring texels of one map the curvature is not diagonal either: a pixel's lookup blends four
 texels, and where a texel is smaller than what the views resolve, the views pin the mean of a neighbourhood
 but not how it splits among its texels (a sub-pixel stripe, a 256² map seen by 128² views). The same probes give
@@ -104,6 +115,9 @@ AMBIGUOUS_WARNING = 0.1
 SIGNIFICANT_COUPLING = True
 #: Cells pooled on each side of a coupling block ((2k+1)² cells; ``significant_block``).
 COUPLING_POOL = 1
+#: One value of a parameter is also coupled with its material's maps scaled, each texel by its own value, from exact
+#: tangents (``WholeTrades``); False: only with the others moved as wholes (the probes' block).
+RELATIVE_TRADES = True
 #: Tiles (2 x 2 texels) pooled on each side when estimating a map's neighbour correlation: (2k+1)² tiles.
 NEIGHBOUR_POOL = 1
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
@@ -136,6 +150,9 @@ class Uncertainty:
     #: key -> float: the noise of the pixels that see the parameter against the mean pixel's, each pixel weighted by
     #: how much it sees of it (``sum J² s_p² / (sum J² · s²)`` over every texel; unclipped; ``heteroscedastic_factor``)
     noise_factor: dict = None
+    #: key -> (C,): the factor on one value's variance from its material's others moved as wholes and scaled
+    #: (``WholeTrades``): ``constant_sigma`` takes the larger of it and ``whole_inflation``
+    relative_inflation: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -144,6 +161,68 @@ class Uncertainty:
         factors = self.whole_inflation or {}
         return {key: np.asarray(value, np.float64) ** 2 * factors.get(key, 1.0)
                 for key, value in self.constant_information.items()}
+
+
+class WholeTrades:
+    """One material's parameters each moved as one value, against every way its other parameters may move as
+    wholes: each one's value (all texels together) and, for a map, its texels scaled by the same share (the
+    direction ``theta`` itself). The block of those directions comes from their exact tangent images, the product
+    of two independent renders per entry (``_constant_directions``, ``_relative_directions``).
+
+    Why the scaled direction: a metallic made larger darkens the diffuse of each texel by a share of its own base
+    colour, which the base colour scaled up by the same share gives back; where the base colour varies, the base
+    colour moved all texels alike does not (its block with the metallic's value barely couples). So a constant
+    (or a map's constant candidate) is pinned only by what tells it apart from both."""
+
+    def __init__(self, group, answers: dict):
+        self.directions = []  # (key, channel, "value" | "scale")
+        self.priors = []  # each direction's prior precision: the uniform prior's, moved along it
+        for fp in group:
+            span2 = (fp.mapping.hi - fp.mapping.lo) ** 2
+            for c in range(fp.channels):
+                self.directions.append((fp.key, c, "value"))
+                self.priors.append(12.0 / span2)
+        for fp in group:
+            if fp.kind != "map":
+                continue
+            values = np.asarray(answers[fp.key], np.float64).reshape(-1, fp.channels)
+            span2 = (fp.mapping.hi - fp.mapping.lo) ** 2
+            for c in range(fp.channels):
+                self.directions.append((fp.key, c, "scale"))
+                self.priors.append(12.0 / span2 * float(np.sum(values[:, c] ** 2)))
+        self.keys = [fp.key for fp in group]
+        self.channels = {fp.key: fp.channels for fp in group}
+        n = len(self.directions)
+        self.block = np.zeros((n, n))
+
+    @property
+    def maps(self) -> set:
+        return {key for key, _, kind in self.directions if kind == "scale"}
+
+    def add(self, values: dict, scales: dict):
+        """One view's tangents: ``values`` {(key, c): [t, t]} of the wholes, ``scales`` {(key, c): [t, t]} of the
+        maps scaled."""
+        pairs = [(values if kind == "value" else scales)[key, c] for key, c, kind in self.directions]
+        for i, (a0, a1) in enumerate(pairs):
+            for j in range(i, len(pairs)):
+                b0, b1 = pairs[j]
+                entry = 0.5 * (float(np.sum(a0 * b1)) + float(np.sum(a1 * b0)))
+                self.block[i, j] += entry
+                if j != i:
+                    self.block[j, i] += entry
+
+    def factors(self, noise: float) -> dict:
+        """{key: (C,)} the factor (>= 1, at most ``JOINT_INFLATION``) on each parameter's variance as one value,
+        its own other directions left out (a constant has none; a map's constant candidate is the map held flat)."""
+        out = {}
+        priors = np.asarray(self.priors)
+        for key in self.keys:
+            keep = [i for i, (k, _, kind) in enumerate(self.directions) if k != key or kind == "value"]
+            h = self.block[np.ix_(keep, keep)] / noise
+            factor = inflation_from_blocks(h[None], priors[keep])[0]
+            out[key] = np.array([factor[keep.index(self.directions.index((key, c, "value")))]
+                                 for c in range(self.channels[key])])
+        return out
 
 
 def _leaves(problem, answers: dict):
@@ -320,6 +399,41 @@ def _widths(problem, leaves) -> dict:
             if fp.kind == "map" and isinstance(leaves[fp.key], mi.TensorXf)}
 
 
+def _tangent_pair(problem, leaves, fp, direction, sensor, spp, seed) -> list:
+    """Two independent renders' tangent images (H, W, C) of moving ``fp``'s leaf along ``direction`` (a Dr.Jit value
+    of the leaf's type), every other parameter held without derivatives."""
+    leaf = leaves[fp.key]
+    tangents = []
+    for half in range(2):
+        # A fresh leaf in the scene; only this parameter tracks derivatives: the others go in detached,
+        # or forward mode would walk their edges into the scene too.
+        fresh = type(leaf)(dr.detach(leaf))
+        dr.enable_grad(fresh)
+        others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
+        problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
+        tangents.append(tangent_image(problem, [(fresh, direction)], sensor, spp, seed + 2 * half))
+    problem.put(leaves, _widths(problem, leaves))
+    return tangents
+
+
+def _relative_directions(problem, leaves, sensor, spp, view, grouped) -> dict:
+    """{(key, channel): [tangent, tangent]}: each map of ``grouped`` (keys of maps in a material with other fitted
+    parameters) scaled about zero, channel by channel: the direction ``theta_c`` itself, every texel moved by its
+    own value (a base colour made darker everywhere by the same share; see ``WholeTrades``)."""
+    found = {}
+    for fp in problem.fitted:
+        leaf = leaves[fp.key]
+        if fp.key not in grouped or not isinstance(leaf, mi.TensorXf):
+            continue
+        values = np.asarray(dr.detach(leaf).numpy(), np.float32)
+        for c in range(fp.channels):
+            direction = np.zeros(values.shape, np.float32)
+            direction[..., c] = values[..., c]
+            found[fp.key, c] = _tangent_pair(problem, leaves, fp, mi.TensorXf(direction), sensor, spp,
+                                             80_000 + 37 * view + 5 * c)
+    return found
+
+
 def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvature_c, gradient_c, noise_image=None,
                          weighted_c=None):
     """Forward-mode derivatives of one view for each parameter moved as a whole, channel by channel: the tangent
@@ -327,34 +441,28 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
     two estimates of the gradient ``sum_p r_p J_p`` (exact directions, no random probes: measured, the probes
     left a scalar's curvature negative in 2 of 6 seeds, which read as "no evidence"). Raises
     ``fitting.forward.ForwardModeRefused`` where Dr.Jit refuses such a render. ``noise_image`` (H, W, C): each
-    pixel's noise variance (``pixel_noise``); with it, ``sum_p J_p² s_p²`` goes into ``weighted_c``."""
+    pixel's noise variance (``pixel_noise``); with it, ``sum_p J_p² s_p²`` goes into ``weighted_c``. Returns
+    {(key, channel): [tangent, tangent]}."""
+    found = {}
     for fp in problem.fitted:
         leaf = leaves[fp.key]
         for c in range(fp.channels):
-            tangents = []
-            for half in range(2):
-                if isinstance(leaf, mi.TensorXf):
-                    direction = np.zeros(tuple(leaf.shape), np.float32)
-                    direction[..., c] = 1.0
-                    tangent = mi.TensorXf(direction)
-                elif isinstance(leaf, mi.Color3f):
-                    tangent = mi.Color3f(*[1.0 if i == c else 0.0 for i in range(3)])
-                else:
-                    tangent = mi.Float(1.0)
-                # A fresh leaf in the scene; only this parameter tracks derivatives: the others go in detached,
-                # or forward mode would walk their edges into the scene too.
-                fresh = type(leaf)(dr.detach(leaf))
-                dr.enable_grad(fresh)
-                others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
-                problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
-                s = 70_000 + 37 * view + 5 * c + 2 * half
-                tangents.append(tangent_image(problem, [(fresh, tangent)], sensor, spp, s))
-            problem.put(leaves, _widths(problem, leaves))
+            if isinstance(leaf, mi.TensorXf):
+                direction = np.zeros(tuple(leaf.shape), np.float32)
+                direction[..., c] = 1.0
+                tangent = mi.TensorXf(direction)
+            elif isinstance(leaf, mi.Color3f):
+                tangent = mi.Color3f(*[1.0 if i == c else 0.0 for i in range(3)])
+            else:
+                tangent = mi.Float(1.0)
+            tangents = found[fp.key, c] = _tangent_pair(problem, leaves, fp, tangent, sensor, spp,
+                                                        70_000 + 37 * view + 5 * c)
             curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
             if noise_image is not None:
                 weighted_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1] * noise_image))
             for half in range(2):
                 gradient_c[fp.key][half, c] += float(np.sum(residuals[half] * tangents[half]))
+    return found
 
 
 def _whole_sums(gradient: np.ndarray, channels: int) -> np.ndarray:
@@ -396,6 +504,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         size = sum(fp.channels for fp in group)
         wholes.append(([fp.key for fp in group], [fp.channels for fp in group], np.zeros((size, size)),
                        np.zeros((size, size))))
+    # Each material's parameters as one value against its others moved as wholes and scaled (``WholeTrades``).
+    trades = [WholeTrades(group, answers) for group in material_groups(problem)] if RELATIVE_TRADES else []
+    grouped = set().union(*(trade.maps for trade in trades)) if trades else set()
     # Two independent estimates of the residual's gradient J^T r, summed over the views (see ``offset``).
     gradient = [{key: np.zeros(shape) for key, shape in shapes.items()} for _ in range(GRADIENT_ESTIMATES)]
     # Each map's 2 x 2 tiles moved together: the product of two independent estimates of their summed gradient.
@@ -431,8 +542,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         noise_tensor = mi.TensorXf(noise_image.astype(np.float32)) if HETEROSCEDASTIC else None
         if refused is None:
             try:
-                _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c,
-                                     noise_image, weighted_c)
+                values = _constant_directions(problem, leaves, sensor, spp, v, renders, curvature_c, gradient_c,
+                                              noise_image, weighted_c)
+                if trades:
+                    scales = _relative_directions(problem, leaves, sensor, spp, v, grouped)
+                    for trade in trades:
+                        trade.add(values, scales)
             except ForwardModeRefused as error:
                 refused = str(error)
                 problem.put(leaves, _widths(problem, leaves))
@@ -503,6 +618,10 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         for key, c in zip(keys, chans):
             whole_inflation[key] = factors[start:start + c]
             start += c
+    relative_inflation = {}
+    if refused is None:
+        for trade in trades:
+            relative_inflation.update(trade.factors(noise))
     for fp in problem.fitted:
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
@@ -537,14 +656,16 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
         # Coupled: as a whole, the parameter trades against its material's others (a grey metal for a dielectric
         # whose colour absorbs the difference) as its texels do cell by cell.
-        coupled_c = whole_inflation.get(fp.key, 1.0)
+        # And against the others' maps scaled (``WholeTrades``), the larger of the two. Not in the floor of a map's
+        # regions (``coupled_whole_variance``): a region's texels carry their cells' trades in their own sigma.
+        coupled_c = np.maximum(whole_inflation.get(fp.key, 1.0), relative_inflation.get(fp.key, 1.0))
         constant[fp.key] = np.sqrt(np.minimum(coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2) +
                                               np.maximum(step2_c, wander_c), span ** 2 / 12.0))
         information[fp.key] = np.sqrt(1.0 / (jtj_c / (noise * factor_c) + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor)
+                       whole_inflation, notes, noise_factor, relative_inflation)
 
 
 def summarise(problem, fp, answer, sigma) -> dict:

@@ -249,8 +249,52 @@ def test_a_constant_that_trades_against_its_materials_map_is_widened_by_their_wh
     metallic = next(fp for fp in problem.fitted if fp.name == "metallic")
     factor = float(found.whole_inflation[metallic.key][0])
     assert 1.0 <= factor <= 25.0 and set(found.whole_inflation) == {fp.key for fp in problem.fitted}, factor
-    assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(factor) * found.constant_information[
-        metallic.key][0], 1.0 / np.sqrt(12.0))
+    # The base colour scaled is a way to trade too (``WholeTrades``): the larger factor widens the metallic's sigma.
+    relative = float(found.relative_inflation[metallic.key][0])
+    assert relative >= 1.0 and set(found.relative_inflation) == {fp.key for fp in problem.fitted}
+    assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(max(factor, relative)) *
+                                                               found.constant_information[metallic.key][0],
+                                                               1.0 / np.sqrt(12.0))
+
+
+def test_a_constant_whose_darkening_the_base_colour_scaled_gives_back_is_widened_by_that_trade():
+    """A metallic value darkens each texel's diffuse by a share of its own base colour: the base colour scaled up by
+    the same share gives it back, and only the highlight tells them apart. Where the base colour varies, moving its
+    texels all alike does not give it back, so the wholes' block alone misses the trade; the scaled direction
+    (``WholeTrades``, from tangent images) catches it, as much as the exact marginal variance says."""
+    from types import SimpleNamespace
+
+    from fitting.uncertainty import WholeTrades
+
+    rng = np.random.default_rng(0)
+    unit = SimpleNamespace(lo=0.0, hi=1.0)
+    metallic = SimpleNamespace(key="metallic", channels=1, kind="constant", mapping=unit)
+    colour = SimpleNamespace(key="colour", channels=1, kind="map", mapping=unit)
+    texels = np.where(np.arange(64) < 32, 0.2, 0.8).reshape(8, 8, 1)  # two colours side by side
+    pixel_texel = rng.integers(0, 64, size=4000)
+    highlight = 0.3 * rng.gamma(0.3, 1.0, size=4000)  # a view-dependent specular share, sparse
+    m, c = 0.3, texels.ravel()[pixel_texel]
+    # Image derivatives of I = (1 - m) c + m h along each direction (one view; both renders alike: no noise).
+    d_metallic = -c + highlight
+    d_colour_value = np.full(4000, 1.0 - m)
+    d_colour_scale = (1.0 - m) * c
+    values = {("metallic", 0): [d_metallic] * 2, ("colour", 0): [d_colour_value] * 2}
+    scales = {("colour", 0): [d_colour_scale] * 2}
+    trade = WholeTrades([metallic, colour], {"metallic": np.array([m]), "colour": texels})
+    trade.add(values, scales)
+    noise = 1e-3
+    factor = trade.factors(noise)["metallic"][0]
+    # The exact marginal against the value and the scale of the colour, with the same priors.
+    directions = np.stack([d_metallic, d_colour_value, d_colour_scale])
+    h = directions @ directions.T / noise + np.diag([12.0, 12.0, 12.0 * float(np.sum(texels ** 2))])
+    exact = np.linalg.inv(h)[0, 0] * h[0, 0]
+    np.testing.assert_allclose(factor, min(exact, 25.0), rtol=1e-6)
+    # Against the value alone, the trade is much smaller: the scaled direction is what carries it.
+    alone = directions[:2] @ directions[:2].T / noise + np.diag([12.0, 12.0])
+    assert np.linalg.inv(alone)[0, 0] * alone[0, 0] < 0.5 * exact and exact > 5.0  # 2.5 against 11.1
+    # The colour map's own scaled direction is not a freedom of its own one value.
+    assert trade.factors(noise)["colour"][0] == pytest.approx(
+        np.linalg.inv(alone)[1, 1] * alone[1, 1], rel=1e-6)
 
 
 def test_pixel_noise_recovers_a_variance_that_changes_across_the_image():
