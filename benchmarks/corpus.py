@@ -362,14 +362,19 @@ def write_chart(results: Path, data: dict):
 NOT_METHOD = ("params", "init", "ranges", "seconds", "iterations", "progress")
 
 
+def fit_defaults() -> dict:
+    """Every field of the fit table with this code's default (a factory's value for those built by one)."""
+    from fitting.config import FitSettings
+
+    return {f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default
+            for f in dataclasses.fields(FitSettings)}
+
+
 def method_settings(options: dict | None) -> dict:
     """Every method field of the fit table as this run fits with it: this code's defaults with ``options`` over
     them. Recorded with a run (``method``) so that a merge compares what the runs fitted with, not only the options
     they named: a default that changes between two runs changes the method though neither named it."""
-    from fitting.config import FitSettings
-
-    settings = {f.name: f.default_factory() if f.default is dataclasses.MISSING else f.default
-                for f in dataclasses.fields(FitSettings) if f.name not in NOT_METHOD}
+    settings = {name: value for name, value in fit_defaults().items() if name not in NOT_METHOD}
     settings.update(options or {})
     return settings
 
@@ -391,9 +396,7 @@ def code_version() -> str | None:
 def beyond_defaults(method: dict | None) -> dict:
     """The options of ``method`` that differ from the fit table's defaults of this code (a variant run before a
     default changed to its value is a run at the defaults now)."""
-    from fitting.config import FitSettings
-
-    defaults = {f.name: f.default for f in dataclasses.fields(FitSettings)}
+    defaults = fit_defaults()
     return {k: v for k, v in (method or {}).items() if k not in defaults or defaults[k] != v}
 
 
