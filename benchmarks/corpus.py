@@ -128,6 +128,7 @@ def param_record(entry: dict, baseline_rmse) -> dict:
             "resolved_fraction": number(entry.get("resolved_fraction")),
             "offset_invariant": bool(entry.get("offset_invariant")), "ladder": entry.get("ladder"),
             "map_level": entry.get("map_level"),
+            "unidentifiable_by": entry.get("unidentifiable_by"),
             "baseline_rmse": base,
             "ratio": ratio_of(base, ours),
             "above_start": bool(ours is not None and start is not None and ours > start)}
@@ -206,15 +207,25 @@ def _fmt(value, digits: int = 3, percent: bool = False) -> str:
     return f"{100 * value:.0f}%" if percent else f"{value:.{digits}f}"
 
 
-COLUMNS = ("case", "param", "start", "seen", "identifiable", "ident. %", "calib.", "model", "seconds",
+COLUMNS = ("case", "param", "start", "seen", "identifiable", "ident. %", "wide by", "calib.", "model", "seconds",
            "tutorial", "ratio", "")
+
+
+def _wide_by(p: dict) -> str:
+    """The term that keeps most of the seen texels that are not identifiable so, and their share of the seen
+    (``report.json``'s ``unidentifiable_by``); empty where the record has none (an older record, or none wide)."""
+    causes = p.get("unidentifiable_by") or {}
+    if not causes:
+        return ""
+    cause = max(causes, key=causes.get)
+    return f"{cause.replace('_', ' ')} {100 * causes[cause]:.0f}%"
 
 
 def table_rows(records: dict) -> list[tuple]:
     rows = []
     for name, rec in records.items():
         if "error" in rec:
-            rows.append((name, "-", "failed: " + rec["error"][:60], *[""] * 9))
+            rows.append((name, "-", "failed: " + rec["error"][:60], *[""] * (len(COLUMNS) - 3)))
             continue
         for pname, p in rec["params"].items():
             flags = []
@@ -223,7 +234,8 @@ def table_rows(records: dict) -> list[tuple]:
             if rec["status"] != "completed":
                 flags.append(rec["status"])
             rows.append((name, pname, _fmt(p["rmse_initial"]), _fmt(p["rmse_seen"]), _fmt(p["rmse_identifiable"]),
-                         _fmt(p["identifiable_fraction"], percent=True), _fmt(p["calibration"], percent=True),
+                         _fmt(p["identifiable_fraction"], percent=True), _wide_by(p),
+                         _fmt(p["calibration"], percent=True),
                          _model_text(p), f"{rec['pbrfit']['seconds']:.0f}", _fmt(p["baseline_rmse"]),
                          _fmt(p["ratio"], 1) + ("x" if p["ratio"] is not None else ""), ", ".join(flags)))
     return rows

@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 FIGURES = ("model", "regions", "map_level", "rmse_seen", "rmse_identifiable", "identifiable_fraction",
-           "calibration")
+           "calibration", "unidentifiable_by")
 
 
 def override(assignment: str):
@@ -102,8 +102,11 @@ def main(argv=None) -> int:
         print(f"\n== {name} ({done['iterations']} steps; analysis {done['analysis_seconds']:.0f} s)")
         for pname, after in done["after"].items():
             before = done["before"].get(pname, {})
-            cells = "  ".join(f"{k}: {before.get(k)!s:.6} -> {after.get(k)!s:.6}" for k in FIGURES)
-            print(f"  {pname}: {cells}")
+            cells = "  ".join(f"{k}: {before.get(k)!s:.6} -> {after.get(k)!s:.6}" for k in FIGURES
+                              if k != "unidentifiable_by")
+            causes = after.get("unidentifiable_by") or {}
+            wide = ", ".join(f"{term} {100 * share:.0f}%" for term, share in causes.items())
+            print(f"  {pname}: {cells}" + (f"  not identifiable by: {wide}" if wide else ""))
     (args.results / "reanalysed.json").write_text(json.dumps(record, indent=2))
     print(f"\nwrote {args.results / 'reanalysed.json'}")
     return 0

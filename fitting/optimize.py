@@ -147,6 +147,7 @@ class FitRun:
         # key -> [per channel] the factors on its variance as one value: its material's others moved as wholes, and
         # those and their maps scaled (uncertainty.py)
         self.whole_coupling, self.relative_coupling = {}, {}
+        self.sigma_terms = {}  # key -> {term: variance}: what the chosen answer's sigma is made of (select.py)
         self.analysis_error = None
         self.analysis_notes = []
         #: Seconds spent compiling kernels off the clock: before the first step and at each ladder level.
@@ -232,15 +233,14 @@ class FitRun:
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
-        chosen, selection, sigmas = select_models(self.problem, estimates, found.sigma,
-                                                  max(16, 4 * self.settings.spp), found.constant_information,
-                                                  found.constant_sigma,
-                                                  refit_with={"loss_fn": self.loss_fn, "spp": max(16, 4 * self.settings.spp),
-                                                              "seed": self.settings.seed,
-                                                              "lr": self.settings.constant_lr,
-                                                              "frozen": FROZEN},
-                                                  whole_variance=found.coupled_whole_variance())
+        judge_spp = max(16, 4 * self.settings.spp)
+        chosen, selection, sigmas, terms = select_models(
+            self.problem, estimates, found.sigma, judge_spp, found.constant_information, found.constant_sigma,
+            refit_with={"loss_fn": self.loss_fn, "spp": judge_spp, "seed": self.settings.seed,
+                        "lr": self.settings.constant_lr, "frozen": FROZEN},
+            whole_variance=found.coupled_whole_variance(), terms=found.terms, constant_terms=found.constant_terms)
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
+        self.sigma_terms = dict(terms)
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
         self.correlation = {key: float(np.median(value)) for key, value in (found.correlation or {}).items()}
         self.noise_factor = dict(found.noise_factor or {})
@@ -436,7 +436,8 @@ class FitRun:
             if fp.name in resolved:
                 entry.update(rmse_resolved=resolved[fp.name], resolved_fraction=fp.resolved_fraction)
             if fp.key in self.sigma:
-                entry.update(summarise(self.problem, fp, answers[fp.key], self.sigma[fp.key]))
+                entry.update(summarise(self.problem, fp, answers[fp.key], self.sigma[fp.key],
+                                       self.sigma_terms.get(fp.key)))
                 entry.update(self.selection.get(fp.name, {}))
                 if fp.key in self.inflation:
                     entry["coupling_inflation_median"] = self.inflation[fp.key]

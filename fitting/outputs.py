@@ -310,6 +310,11 @@ def _figure_rows(report: dict) -> list[tuple[str, str]]:
                 continue
             text = f"{value:.4f}" if isinstance(value, float) else json.dumps(value)
             rows.append((f"{name}: {field_name}", text))
+        causes = p.get("unidentifiable_by")
+        if isinstance(causes, dict) and causes:
+            rows.append((f"{name}: not identifiable, by", ", ".join(
+                f"{term.replace('_', ' ')} {100 * share:.0f} % of seen texels"
+                for term, share in sorted(causes.items(), key=lambda item: -item[1]))))
         if isinstance(p.get("release"), dict):
             rows.append((f"{name}: release", release_text(p["release"])))
     for line in report.get("warnings") or []:

@@ -87,6 +87,18 @@ class RegionModel:
         sigma = np.where(inside[..., None], self.sigma[idx], self.fallback_sigma)
         return answer, sigma
 
+    def terms_map(self) -> dict:
+        """{term: variance (h, w, C)} on the partition's grid, as ``as_map``'s sigma is made: "information" (the
+        regions' least squares, floored by the whole parameter's) and "model_spread" (the spread of their resolved
+        texels, ``region_sigmas``)."""
+        labels = self.partition.labels
+        inside = (labels >= 0)[..., None]
+        idx = np.where(labels >= 0, labels, 0)
+        information = np.minimum(self.variance, self.sigma ** 2)
+        spread = np.maximum(self.sigma ** 2 - self.variance, 0.0)
+        return {"information": np.where(inside, information[idx], self.fallback_sigma ** 2),
+                "model_spread": np.where(inside, spread[idx], 0.0)}
+
     def prediction(self, shape) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variance) of each texel of the map grid ``shape`` (h, w, C) under this model."""
         covered = self.shares.sum(axis=1, keepdims=True)

@@ -142,33 +142,40 @@ class Candidate:
     detail: str = ""
     regions: object = None  # regions: the ``fitting.regions.RegionModel`` it came from
     resolution: tuple | None = None  # a map: the (h, w) of the ladder level it holds (a coarser one: fewer texels)
+    #: {term: variance like ``sigma``}: what its sigma is made of (``fitting.uncertainty.SIGMA_TERMS``); None: not
+    #: split (the shared map, whose sigma combines a texel's own and its region's)
+    terms: dict | None = None
 
     @property
     def label(self) -> str:
         return f"{self.model}: {self.detail}" if self.detail else self.model
 
 
-def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, whole_variance=None) -> list:
+def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, whole_variance=None,
+                   terms=None, constant_terms=None) -> list:
     """The candidates of one parameter, most complex first (see the module docstring). ``whole_variance``
     {key: (C,)}: the information's variance of the parameter moved as a whole, coupled with its material's
-    others (``fitting.uncertainty``): the floor of its regions' variances (``fit_regions``)."""
+    others (``fitting.uncertainty``): the floor of its regions' variances (``fit_regions``). ``terms`` {term:
+    variance like ``sigma``} and ``constant_terms`` {term: (C,)}: what the map's sigma and one value's sigma are
+    made of (``fitting.uncertainty.Uncertainty.terms``), carried into each candidate's ``terms``."""
     answer = np.asarray(answer, np.float64)
     start = start_like(problem, fp, answer.shape)
     prior = np.full(answer.shape, (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0))
-    held = Candidate("held", start, prior, 0)
+    held = Candidate("held", start, prior, 0, terms={"information": prior ** 2})  # what the views left: the prior
     if fp.kind != "map":
-        return [Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels), held]
+        return [Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels, terms=terms), held]
     sigma = np.asarray(sigma, np.float64)
-    fine = Candidate("map", answer, sigma, int(answer.size), resolution=tuple(answer.shape[:2]))
+    fine = Candidate("map", answer, sigma, int(answer.size), resolution=tuple(answer.shape[:2]), terms=terms)
     lo, hi = fp.mapping.lo, fp.mapping.hi
     whole = None
     if whole_variance and fp.key in whole_variance:
         whole = np.asarray(whole_variance[fp.key], np.float64).ravel()[: fp.channels]
     coarser = []
     for shape in coarser_shapes([fp.shape_at(level) for level in range(len(fp.levels))], answer.shape):
-        coarse, coarse_sigma = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole)
+        coarse, coarse_sigma, coarse_terms = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole,
+                                                         with_terms=True)
         coarser.append(Candidate("map", coarse, coarse_sigma, shape[0] * shape[1] * fp.channels,
-                                 f"{shape[0]}x{shape[1]}, coarser", resolution=shape))
+                                 f"{shape[0]}x{shape[1]}, coarser", resolution=shape, terms=coarse_terms))
     if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
         return [fine] + coarser + [held]
     models = [fit_regions(partition, answer, sigma, lo, hi, whole) for partition in partitions(problem, fp, answers)]
@@ -176,7 +183,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
     for model in models:
         region_answer, region_sigma = model.as_map()
         regions.append(Candidate("regions", region_answer, region_sigma, model.partition.count * fp.channels,
-                                 model.partition.name, model))
+                                 model.partition.name, model, terms=model.terms_map()))
     shared = []
     if models:
         # Sharing follows the partition whose constants leave the least unexplained spread in the texels.
@@ -185,7 +192,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         shared = [Candidate("shared", answer_shared, sigma_shared, int(answer.size), best.partition.name)]
     found = [fine] + shared + coarser + regions
     const = information_weighted_constant(answer, sigma, fp.channels)
-    const_sigma = None
+    const_sigma, const_terms = None, None
     if constant_sigma and fp.key in constant_sigma:
         # One value's sigma from the views, plus the spread of the map's resolved texels beyond their noise:
         # a constant answer for a truth that varies must not claim a constant's confidence (measured: a
@@ -194,15 +201,25 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         whole = np.ones((answer.size // fp.channels, 1))
         one = region_sigmas(whole, answer, sigma, variance, lo, hi)[0]
         const_sigma = np.broadcast_to(one, answer.shape).copy()
-    found.append(Candidate("constant", np.broadcast_to(const, answer.shape).copy(), const_sigma, fp.channels))
+        if constant_terms is not None:
+            split = {name: np.ravel(value)[: fp.channels] for name, value in constant_terms.items()}
+            split["model_spread"] = np.maximum(one ** 2 - variance[0], 0.0)
+            const_terms = {name: np.broadcast_to(value, answer.shape).copy() for name, value in split.items()}
+    found.append(Candidate("constant", np.broadcast_to(const, answer.shape).copy(), const_sigma, fp.channels,
+                           terms=const_terms))
     return found + [held]
 
 
 def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None,
                   value_sigma: dict | None = None, refit_with: dict | None = None,
-                  whole_variance: dict | None = None) -> tuple[dict, dict, dict]:
+                  whole_variance: dict | None = None, terms: dict | None = None,
+                  constant_terms: dict | None = None) -> tuple[dict, dict, dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
-    sigma {key: array} of the chosen answers).
+    sigma {key: array} of the chosen answers, {key: {term: variance}} what those sigmas are made of).
+
+    ``terms`` {key: {term: variance}} and ``constant_terms`` {key: {term: (C,)}}: what the maps' and one value's
+    sigmas are made of (``fitting.uncertainty.Uncertainty``); the chosen answers' terms add "ambiguity", what the
+    candidates not told apart and the flips' other explanations added to their sigma.
 
     ``sigma`` {key: array}: each texel's sigma of the map (weights the constants and regions built from it);
     ``constant_sigma`` {key: (C,)}: one value's sigma from the views' information alone (not how far the
@@ -220,7 +237,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
     options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma,
-                                      whole_variance)
+                                      whole_variance, (terms or {}).get(fp.key), (constant_terms or {}).get(fp.key))
                for fp in problem.fitted}
     judge = HeldOutJudge(problem, spp)
     chosen = {fp.key: options[fp.key][0] for fp in problem.fitted}
@@ -314,6 +331,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                                       (fp.mapping.hi - fp.mapping.lo) ** 2 / 12.0)
         if widened is not None:
             chosen[fp.key], ambiguous[fp.key] = widened
+    chosen_terms = {key: with_ambiguity(c) for key, c in chosen.items() if c.terms is not None and c.sigma is not None}
     report = {}
     for fp in problem.fitted:
         pick = chosen[fp.key]
@@ -340,7 +358,19 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         if filled is not None:
             chosen[fp.key], report[fp.name]["unseen_from"] = filled
     sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
-    return current(chosen), report, sigmas
+    return current(chosen), report, sigmas, chosen_terms
+
+
+def with_ambiguity(pick: Candidate) -> dict:
+    """The pick's terms with "ambiguity": its variance beyond the sum of its own terms, what ``widen_for_ambiguity``
+    and the flips (``fitting.flips``) added for the answers the views did not tell apart (the prior's cap can
+    only take away)."""
+    terms = {name: np.asarray(value, np.float64) for name, value in pick.terms.items()}
+    total = sum(np.broadcast_to(value, np.shape(pick.sigma)) for value in terms.values())
+    extra = np.maximum(np.asarray(pick.sigma, np.float64) ** 2 - total, 0.0)
+    if np.any(extra > 1e-12):
+        terms["ambiguity"] = extra
+    return terms
 
 
 @dataclass
@@ -412,5 +442,5 @@ def fill_unseen(fp, pick: Candidate, options: list):
     return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
-__all__ = ["select_models", "widen_for_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant",
-           "HeldOutJudge", "NO_EVIDENCE", "Candidate", "candidates_for", "ORDER"]
+__all__ = ["select_models", "widen_for_ambiguity", "with_ambiguity", "Comparison", "TOLD_APART",
+           "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate", "candidates_for", "ORDER"]

@@ -122,6 +122,13 @@ RELATIVE_TRADES = True
 NEIGHBOUR_POOL = 1
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
 IDENTIFIABLE_SIGMA = 0.05
+#: The terms a sigma's variance is made of, as the report names them (``summarise``'s ``unidentifiable_by``):
+#: the views' information (curvature, pixel noise, coupling; for a parameter held at its start, the prior it
+#: keeps), the answer's distance from the data's optimum (the Gauss-Newton step) or, where larger, the wander of
+#: the iterates' average (the sigma takes the larger of the two), the spread a simpler model leaves in the map's
+#: resolved texels (regions, a coarser map, a constant), and the difference to candidates the views did not tell
+#: apart from the chosen one (``fitting.select``).
+SIGMA_TERMS = ("information", "distance", "wander", "model_spread", "ambiguity")
 #: The noise is taken pixel by pixel (the sandwich variance of the least-squares answer, see
 #: ``heteroscedastic_factor``); False: one noise variance for every pixel (the Laplace approximation alone).
 HETEROSCEDASTIC = True
@@ -153,6 +160,12 @@ class Uncertainty:
     #: key -> (C,): the factor on one value's variance from its material's others moved as wholes and scaled
     #: (``WholeTrades``): ``constant_sigma`` takes the larger of it and ``whole_inflation``
     relative_inflation: dict = None
+    #: key -> {term: variance like the answer}: what ``sigma``'s variance is made of, before the prior's cap
+    #: (``SIGMA_TERMS``: "information", the views' curvature with the pixels' noise and the coupling; "distance",
+    #: how far the answer may still be from the data's optimum)
+    terms: dict = None
+    #: key -> {term: (C,)}: the same for ``constant_sigma``
+    constant_terms: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -596,6 +609,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     noise = max(total - render_noise / max(count, 1), 0.1 * total, 1e-12)
     sigma, constant, information = {}, {}, {}
     inflation, correlation, noise_factor = {}, {}, {}
+    terms, constant_terms = {}, {}
     samples = len(problem.sensors) * probes  # the products summed into every block
     for group, grid, block, squares in joint:
         # Each cell's prior: its texels' uniform priors, moved together (a cell of n texels, n times one's).
@@ -646,6 +660,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if spread and spread.get(fp.key) is not None:
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
         sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
+        terms[fp.key] = {"information": posterior, **distance_terms(step2, wander, np.shape(posterior))}
         jtj_c = np.maximum(curvature_c[fp.key], 0.0)
         factor_c = 1.0
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
@@ -659,23 +674,51 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # And against the others' maps scaled (``WholeTrades``), the larger of the two. Not in the floor of a map's
         # regions (``coupled_whole_variance``): a region's texels carry their cells' trades in their own sigma.
         coupled_c = np.maximum(whole_inflation.get(fp.key, 1.0), relative_inflation.get(fp.key, 1.0))
-        constant[fp.key] = np.sqrt(np.minimum(coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2) +
-                                              np.maximum(step2_c, wander_c), span ** 2 / 12.0))
+        coupled_variance = coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2)
+        distance_c = np.broadcast_to(np.maximum(step2_c, wander_c), np.shape(coupled_variance))
+        constant[fp.key] = np.sqrt(np.minimum(coupled_variance + distance_c, span ** 2 / 12.0))
+        constant_terms[fp.key] = {"information": coupled_variance,
+                                  **distance_terms(step2_c, wander_c, np.shape(coupled_variance))}
         information[fp.key] = np.sqrt(1.0 / (jtj_c / (noise * factor_c) + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
+            terms[fp.key] = {name: value.reshape(shapes[fp.key]) for name, value in constant_terms[fp.key].items()}
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor, relative_inflation)
+                       whole_inflation, notes, noise_factor, relative_inflation, terms, constant_terms)
 
 
-def summarise(problem, fp, answer, sigma) -> dict:
+def distance_terms(step2, wander, shape) -> dict:
+    """{"distance", "wander"}: the variance of how far the answer may be from the data's optimum, which is the larger
+    of the Gauss-Newton step's square and the iterates' average's wander, put down to whichever it is."""
+    step2 = np.broadcast_to(np.asarray(step2, np.float64), shape)
+    wander = np.broadcast_to(np.asarray(wander, np.float64), shape)
+    return {"distance": np.where(step2 >= wander, step2, 0.0), "wander": np.where(step2 >= wander, 0.0, wander)}
+
+
+def _largest_term(terms: dict) -> dict:
+    """{term: variance} per channel -> {term: the channel-largest variance}, then which term is largest: a
+    boolean array per term (ties to the first in ``SIGMA_TERMS`` order)."""
+    names = [name for name in SIGMA_TERMS if name in terms]
+    stacked = np.stack([np.asarray(terms[name], np.float64) for name in names])
+    best = np.argmax(stacked, axis=0)
+    return {name: best == i for i, name in enumerate(names)}
+
+
+def summarise(problem, fp, answer, sigma, terms: dict | None = None) -> dict:
     """Report figures of one parameter on the metric grid: identifiable fraction (seen texels with sigma at most
-    5 % of the range), RMSE over them, the calibration (share of seen texels within 2 sigma of the truth)."""
+    5 % of the range), RMSE over them, the calibration (share of seen texels within 2 sigma of the truth).
+
+    ``terms`` {term: variance like ``sigma``} (``SIGMA_TERMS``; the chosen model's, ``fitting.select``): what keeps
+    the seen texels that are not identifiable so, as ``unidentifiable_by`` {term: share of the seen texels whose
+    largest variance term it is}; the shares add up to one less the identifiable fraction."""
     span = fp.mapping.hi - fp.mapping.lo
     out = {"sigma_median": float(np.median(sigma))}
     if fp.metric_shape is None:  # a scene constant: one value
         s = float(np.max(sigma))
         out["identifiable_fraction"] = float(s <= IDENTIFIABLE_SIGMA * span)
+        if terms and not out["identifiable_fraction"]:
+            largest = {name: float(np.max(value)) for name, value in terms.items()}
+            out["unidentifiable_by"] = {max(SIGMA_TERMS, key=lambda n: largest.get(n, -1.0)): 1.0}
         if fp.truth is not None:
             err = float(np.max(np.abs(np.asarray(answer).ravel() - fp.truth.ravel())))
             out["calibration"] = float(err <= 2 * s)
@@ -692,6 +735,16 @@ def summarise(problem, fp, answer, sigma) -> dict:
     seen = fp.metric_coverage > 0
     identifiable = seen & (sig <= IDENTIFIABLE_SIGMA * span)
     out["identifiable_fraction"] = float(identifiable.sum() / max(seen.sum(), 1))
+    if terms:
+        on_grid = {}
+        for name, value in terms.items():
+            value = np.asarray(value, np.float64)
+            if fp.kind == "constant":
+                value = np.broadcast_to(value.ravel()[: fp.channels], (*grid, fp.channels))
+            on_grid[name] = np.maximum(resize(value, grid), 0.0).max(axis=-1)
+        wide = seen & ~identifiable
+        out["unidentifiable_by"] = {name: float((wide & where).sum() / max(seen.sum(), 1))
+                                    for name, where in _largest_term(on_grid).items() if (wide & where).any()}
     if fp.truth is not None:
         fit = resize(ans, grid)
         truth = fp.truth_metric
@@ -708,6 +761,16 @@ def summarise(problem, fp, answer, sigma) -> dict:
 
 #: What a user can do where two parameters trade against each other (both warnings about it end with it).
 TELL_APART = "hold one of them at a known value, or add views or lighting that tell them apart"
+#: What a user can do where a parameter is mostly unidentifiable, by the term that keeps most of its texels so
+#: (``summarise``'s ``unidentifiable_by``).
+UNIDENTIFIABLE_HINTS = {
+    "information": "add views or a sharper environment",
+    "distance": "the fit had not settled: give it more time (fit.seconds)",
+    "wander": "the optimiser's steps still wander: give the fit more time (fit.seconds)",
+    "ambiguity": "the views do not choose between its models (report.json: not_told_apart); add views or a "
+                 "sharper environment",
+    "model_spread": "its texels vary more than the model the views chose can hold; add views to resolve them",
+}
 
 
 def warning_for(fp, figures: dict) -> str | None:
@@ -724,8 +787,10 @@ def warning_for(fp, figures: dict) -> str | None:
                 f"both: {TELL_APART}")
     fraction = figures.get("identifiable_fraction")
     if fraction is not None and fraction < 0.5:
+        causes = figures.get("unidentifiable_by") or {}
+        cause = max(causes, key=causes.get) if causes else "information"
         return (f"{fp.name}: {100 * fraction:.0f} % of seen texels identifiable under this lighting; "
-                "add views or a sharper environment")
+                f"{UNIDENTIFIABLE_HINTS[cause]}")
     coupling = figures.get("coupling_inflation_median")
     if coupling is not None and coupling >= COUPLING_WARNING:
         return (f"{fp.name}: trades against the material's other fitted maps (their coupling multiplies its "
@@ -733,6 +798,7 @@ def warning_for(fp, figures: dict) -> str | None:
     return None
 
 
-__all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA", "JOINT_GRID",
+__all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA", "SIGMA_TERMS",
+           "UNIDENTIFIABLE_HINTS", "JOINT_GRID",
            "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks", "NEIGHBOUR_POOL", "tile_sums",
            "neighbour_correlation", "tile_marginal_variance", "material_groups"]

@@ -38,6 +38,11 @@ def test_the_page_exists_while_interrupted_and_after_resume_with_the_final_figur
     assert {"renders/view_00.png", "truth/roughness.png", "error/roughness.png"} <= links
     # The release is on by default: the page says which branch the views kept.
     assert re.search(r"roughness: release</th><td>(decayed|released) kept \(the released map rendered", page)
+    # What keeps the texels that are not identifiable so, largest first (this short fit leaves most of them so).
+    causes = report["params"]["roughness"]["unidentifiable_by"]
+    assert causes, report["params"]["roughness"]
+    largest = max(causes, key=causes.get).replace("_", " ")
+    assert re.search(rf"roughness: not identifiable, by</th><td>{largest} \d+ % of seen texels", page)
 
 
 def test_the_release_line_says_which_branch_was_kept_and_by_how_much():

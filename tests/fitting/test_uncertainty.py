@@ -61,6 +61,7 @@ def test_a_parameter_the_lighting_cannot_reveal_is_held_at_its_start_with_a_larg
     assert p["rmse_seen"] <= p["rmse_initial"] + 1e-9, "no harm: not above the start"
     assert p["identifiable_fraction"] == 0.0
     assert any(w.startswith("roughness: 0 % of seen texels identifiable") for w in result.report["warnings"])
+    assert p["unidentifiable_by"] == {"information": 1.0}, "held: the views left it at the prior"
     sigma = read_image(out / "uncertainty" / "roughness.exr", "linear")
     answer = read_image(out / "maps" / "roughness.exr", "linear")
     assert sigma.shape[:2] == answer.shape[:2], "sigma on the same grid as the map"
@@ -80,6 +81,9 @@ def test_a_detailed_maps_sigma_is_calibrated_on_its_seen_texels():
     assert p["model"] == "map"
     assert p["calibration"] >= 0.75, p
     assert 0 < p["identifiable_fraction"] <= 1 and p["rmse_identifiable"] <= p["rmse_seen"] + 1e-9
+    # Every seen texel that is not identifiable is put down to one term of its variance.
+    assert set(p["unidentifiable_by"]) <= {"information", "distance", "wander", "model_spread", "ambiguity"}, p
+    assert sum(p["unidentifiable_by"].values()) == pytest.approx(1.0 - p["identifiable_fraction"])
     # The pixels that see the map are noisier than the mean pixel of the views (measured: 2.5 times, weighted by
     # how much of the map each sees): the sigma takes their noise, not the mean's.
     assert p["noise_factor"] > 1.5, p
@@ -336,3 +340,74 @@ def test_heteroscedastic_factor_is_the_noise_a_texel_sees_against_the_mean_pixel
     assert np.all(heteroscedastic_factor(np.zeros((6, 6, 1)), np.zeros((6, 6, 1)), noise) == 1.0)
     np.testing.assert_allclose(heteroscedastic_factor(curvature * 1e3 * noise, curvature, noise), hi)
     np.testing.assert_allclose(heteroscedastic_factor(-curvature * noise, curvature, noise), lo)
+
+
+def test_the_report_says_which_term_keeps_texels_unidentifiable():
+    """Each seen texel that is not identifiable is put down to the largest term of its variance: here the views'
+    information leaves a quarter wide, the candidates not told apart another quarter; unseen texels count for
+    nothing, and the shares add up to one less the identifiable fraction."""
+    from types import SimpleNamespace
+
+    from fitting.uncertainty import summarise
+
+    coverage = np.ones((8, 8))
+    coverage[:, 6:] = 0  # unseen: wide, but not counted
+    fp = SimpleNamespace(mapping=SimpleNamespace(lo=0.0, hi=1.0), metric_shape=(8, 8), kind="map", channels=1,
+                         metric_coverage=coverage, truth=None, offset_invariant=False)
+    information = np.full((8, 8, 1), 0.01 ** 2)
+    information[:2] = 0.2 ** 2
+    ambiguity = np.zeros((8, 8, 1))
+    ambiguity[2:4] = 0.15 ** 2
+    ambiguity[:, 6:] = 0.25 ** 2
+    sigma = np.sqrt(information + ambiguity)
+    out = summarise(None, fp, np.full((8, 8, 1), 0.5), sigma, {"information": information, "ambiguity": ambiguity})
+    seen = 8 * 6
+    assert out["identifiable_fraction"] == pytest.approx(4 * 6 / seen)
+    assert out["unidentifiable_by"] == {"information": pytest.approx(2 * 6 / seen),
+                                        "ambiguity": pytest.approx(2 * 6 / seen)}
+
+
+def test_the_warning_names_what_to_do_about_its_largest_term():
+    from types import SimpleNamespace
+
+    from fitting.uncertainty import UNIDENTIFIABLE_HINTS, warning_for
+
+    fp = SimpleNamespace(name="metallic")
+    line = warning_for(fp, {"identifiable_fraction": 0.2, "unidentifiable_by": {"ambiguity": 0.7, "information": 0.1}})
+    hint = UNIDENTIFIABLE_HINTS["ambiguity"]
+    assert line == f"metallic: 20 % of seen texels identifiable under this lighting; {hint}"
+    line = warning_for(fp, {"identifiable_fraction": 0.3, "unidentifiable_by": {"distance": 0.5, "information": 0.2}})
+    assert line.endswith(UNIDENTIFIABLE_HINTS["distance"]) and "fit.seconds" in line
+    assert warning_for(fp, {"identifiable_fraction": 0.1}).endswith("add views or a sharper environment")
+
+
+def test_a_candidates_terms_add_up_to_its_variance_and_widening_reads_as_ambiguity():
+    """A region model's and a coarser map's terms add up to their variance (below the prior's cap); what the
+    widening for candidates not told apart adds is the "ambiguity" term."""
+    from fitting.coarse import coarser_map
+    from fitting.regions import Partition, fit_regions
+    from fitting.select import Candidate, with_ambiguity
+
+    rng = np.random.default_rng(4)
+    labels = np.zeros((16, 16), np.int64)
+    labels[:, 8:] = 1
+    answer = np.where(labels[..., None] == 0, 0.3, 0.6) + rng.normal(0.0, 0.03, (16, 16, 1))
+    sigma = np.full((16, 16, 1), 0.02)
+    model = fit_regions(Partition("test", labels), answer, sigma, 0.0, 1.0)
+    _, region_sigma = model.as_map()
+    terms = model.terms_map()
+    np.testing.assert_allclose(terms["information"] + terms["model_spread"], region_sigma ** 2, rtol=1e-9)
+    assert np.all(terms["model_spread"] > terms["information"]), "a spread beyond the texels' noise dominates"
+    _, coarse_sigma, coarse_terms = coarser_map(answer, sigma, (8, 8), 0.0, 1.0, with_terms=True)
+    np.testing.assert_allclose(coarse_terms["information"] + coarse_terms["model_spread"], coarse_sigma ** 2,
+                               rtol=1e-6, atol=1e-12)
+    pick = Candidate("map", answer, np.full_like(answer, 0.1), answer.size, terms={"information": sigma ** 2})
+    widened = with_ambiguity(pick)
+    np.testing.assert_allclose(widened["ambiguity"], 0.1 ** 2 - 0.02 ** 2)
+    assert "ambiguity" not in with_ambiguity(Candidate("map", answer, sigma, answer.size,
+                                                       terms={"information": sigma ** 2}))
+    # The distance from the optimum is the larger of the Gauss-Newton step and the average's wander: put down to it.
+    from fitting.uncertainty import distance_terms
+
+    split = distance_terms(np.array([0.1, 0.3]), np.array([0.2, 0.2]), (2,))
+    assert split["distance"].tolist() == [0.0, 0.3] and split["wander"].tolist() == [0.2, 0.0]

@@ -229,7 +229,10 @@ def test_runner_reads_the_uncertainty_fields_and_says_na_without_them():
             record["model"]) == (0.04, 0.8, 0.93, "regions")
     row = corpus.table_rows({"c": {"status": "completed", "pbrfit": {"seconds": 20.0},
                                    "params": {"roughness": corpus.param_record(bare, 0.4)}}})[0]
-    assert row[4:8] == ("n/a", "n/a", "n/a", "n/a")
+    assert row[4:9] == ("n/a", "n/a", "", "n/a", "n/a"), "no term named where the report gives none"
+    wide = corpus.param_record(dict(full, unidentifiable_by={"information": 0.05, "ambiguity": 0.15}), 0.05)
+    row = corpus.table_rows({"c": {"status": "completed", "pbrfit": {"seconds": 20.0}, "params": {"r": wide}}})[0]
+    assert row[6] == "ambiguity 15%"
     worse = corpus.param_record(dict(bare, rmse_seen=0.35), 0.4)
     assert worse["above_start"] and "above start" in corpus.table_rows(
         {"c": {"status": "completed", "pbrfit": {"seconds": 1.0}, "params": {"r": worse}}})[0][-1]
