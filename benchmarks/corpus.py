@@ -218,7 +218,8 @@ def _wide_by(p: dict) -> str:
     if not causes:
         return ""
     cause = max(causes, key=causes.get)
-    return f"{cause.replace('_', ' ')} {100 * causes[cause]:.0f}%"
+    share = 100 * causes[cause]
+    return f"{cause.replace('_', ' ')} {share:.0f}%" if share >= 0.5 else f"{cause.replace('_', ' ')} <1%"
 
 
 def table_rows(records: dict) -> list[tuple]:

@@ -233,6 +233,9 @@ def test_runner_reads_the_uncertainty_fields_and_says_na_without_them():
     wide = corpus.param_record(dict(full, unidentifiable_by={"information": 0.05, "ambiguity": 0.15}), 0.05)
     row = corpus.table_rows({"c": {"status": "completed", "pbrfit": {"seconds": 20.0}, "params": {"r": wide}}})[0]
     assert row[6] == "ambiguity 15%"
+    tiny = corpus.param_record(dict(full, unidentifiable_by={"information": 0.002}), 0.05)
+    row = corpus.table_rows({"c": {"status": "completed", "pbrfit": {"seconds": 20.0}, "params": {"r": tiny}}})[0]
+    assert row[6] == "information <1%", "a share that rounds to nothing is not printed as 0 %"
     worse = corpus.param_record(dict(bare, rmse_seen=0.35), 0.4)
     assert worse["above_start"] and "above start" in corpus.table_rows(
         {"c": {"status": "completed", "pbrfit": {"seconds": 1.0}, "params": {"r": worse}}})[0][-1]
