@@ -161,8 +161,8 @@ class Uncertainty:
     #: (``WholeTrades``): ``constant_sigma`` takes the larger of it and ``whole_inflation``
     relative_inflation: dict = None
     #: key -> {term: variance like the answer}: what ``sigma``'s variance is made of, before the prior's cap
-    #: (``SIGMA_TERMS``: "information", the views' curvature with the pixels' noise and the coupling; "distance",
-    #: how far the answer may still be from the data's optimum)
+    #: (``SIGMA_TERMS``: "information", the views' curvature with the pixels' noise and the coupling; "distance" or
+    #: "wander", how far the answer may still be from the data's optimum, ``distance_terms``)
     terms: dict = None
     #: key -> {term: (C,)}: the same for ``constant_sigma``
     constant_terms: dict = None
@@ -696,8 +696,8 @@ def distance_terms(step2, wander, shape) -> dict:
 
 
 def _largest_term(terms: dict) -> dict:
-    """{term: variance} per channel -> {term: the channel-largest variance}, then which term is largest: a
-    boolean array per term (ties to the first in ``SIGMA_TERMS`` order)."""
+    """{term: variance}, all of one shape -> {term: where it is the largest}, a boolean array per term (a tie goes
+    to the first in ``SIGMA_TERMS`` order)."""
     names = [name for name in SIGMA_TERMS if name in terms]
     stacked = np.stack([np.asarray(terms[name], np.float64) for name in names])
     best = np.argmax(stacked, axis=0)
