@@ -78,26 +78,25 @@ class RegionModel:
         return RegionModel(self.partition, np.asarray(values, np.float64), self.sigma, self.shares, self.fallback,
                            self.fallback_sigma, self.variance)
 
-    def as_map(self) -> tuple[np.ndarray, np.ndarray]:
-        """(answer, sigma), each (h, w, C) on the partition's grid."""
+    def _painted(self, per_region, outside) -> np.ndarray:
+        """(h, w, C) on the partition's grid: each labelled texel its region's row of ``per_region`` (R, C), an
+        unlabelled one ``outside``."""
         labels = self.partition.labels
         inside = labels >= 0
-        idx = np.where(inside, labels, 0)
-        answer = np.where(inside[..., None], self.values[idx], self.fallback)
-        sigma = np.where(inside[..., None], self.sigma[idx], self.fallback_sigma)
-        return answer, sigma
+        return np.where(inside[..., None], per_region[np.where(inside, labels, 0)], outside)
+
+    def as_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """(answer, sigma), each (h, w, C) on the partition's grid."""
+        return self._painted(self.values, self.fallback), self._painted(self.sigma, self.fallback_sigma)
 
     def terms_map(self) -> dict:
         """{term: variance (h, w, C)} on the partition's grid, as ``as_map``'s sigma is made: "information" (the
         regions' least squares, floored by the whole parameter's) and "model_spread" (the spread of their resolved
         texels, ``region_sigmas``)."""
-        labels = self.partition.labels
-        inside = (labels >= 0)[..., None]
-        idx = np.where(labels >= 0, labels, 0)
         information = np.minimum(self.variance, self.sigma ** 2)
         spread = np.maximum(self.sigma ** 2 - self.variance, 0.0)
-        return {"information": np.where(inside, information[idx], self.fallback_sigma ** 2),
-                "model_spread": np.where(inside, spread[idx], 0.0)}
+        return {"information": self._painted(information, self.fallback_sigma ** 2),
+                "model_spread": self._painted(spread, 0.0)}
 
     def prediction(self, shape) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variance) of each texel of the map grid ``shape`` (h, w, C) under this model."""

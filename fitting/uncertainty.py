@@ -659,8 +659,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         wander = 0.0
         if spread and spread.get(fp.key) is not None:
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
-        sigma[fp.key] = np.sqrt(np.minimum(posterior + np.maximum(step2, wander), span ** 2 / 12.0))
         terms[fp.key] = {"information": posterior, **distance_terms(step2, wander, np.shape(posterior))}
+        sigma[fp.key] = np.sqrt(np.minimum(sum(terms[fp.key].values()), span ** 2 / 12.0))
         jtj_c = np.maximum(curvature_c[fp.key], 0.0)
         factor_c = 1.0
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
@@ -675,10 +675,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # regions (``coupled_whole_variance``): a region's texels carry their cells' trades in their own sigma.
         coupled_c = np.maximum(whole_inflation.get(fp.key, 1.0), relative_inflation.get(fp.key, 1.0))
         coupled_variance = coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2)
-        distance_c = np.broadcast_to(np.maximum(step2_c, wander_c), np.shape(coupled_variance))
-        constant[fp.key] = np.sqrt(np.minimum(coupled_variance + distance_c, span ** 2 / 12.0))
         constant_terms[fp.key] = {"information": coupled_variance,
                                   **distance_terms(step2_c, wander_c, np.shape(coupled_variance))}
+        constant[fp.key] = np.sqrt(np.minimum(sum(constant_terms[fp.key].values()), span ** 2 / 12.0))
         information[fp.key] = np.sqrt(1.0 / (jtj_c / (noise * factor_c) + 12.0 / span ** 2))
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
@@ -689,7 +688,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
 
 def distance_terms(step2, wander, shape) -> dict:
     """{"distance", "wander"}: the variance of how far the answer may be from the data's optimum, which is the larger
-    of the Gauss-Newton step's square and the iterates' average's wander, put down to whichever it is."""
+    of the Gauss-Newton step's square and the iterates' average's wander, put down to whichever it is (so the two
+    add up to that larger one, and a sigma is the sum of its terms)."""
     step2 = np.broadcast_to(np.asarray(step2, np.float64), shape)
     wander = np.broadcast_to(np.asarray(wander, np.float64), shape)
     return {"distance": np.where(step2 >= wander, step2, 0.0), "wander": np.where(step2 >= wander, 0.0, wander)}
@@ -717,8 +717,8 @@ def summarise(problem, fp, answer, sigma, terms: dict | None = None) -> dict:
         s = float(np.max(sigma))
         out["identifiable_fraction"] = float(s <= IDENTIFIABLE_SIGMA * span)
         if terms and not out["identifiable_fraction"]:
-            largest = {name: float(np.max(value)) for name, value in terms.items()}
-            out["unidentifiable_by"] = {max(SIGMA_TERMS, key=lambda n: largest.get(n, -1.0)): 1.0}
+            largest = _largest_term({name: np.max(value) for name, value in terms.items()})
+            out["unidentifiable_by"] = {name: 1.0 for name, where in largest.items() if where}
         if fp.truth is not None:
             err = float(np.max(np.abs(np.asarray(answer).ravel() - fp.truth.ravel())))
             out["calibration"] = float(err <= 2 * s)
