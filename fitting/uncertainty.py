@@ -120,6 +120,13 @@ COUPLING_POOL = 1
 RELATIVE_TRADES = True
 #: Tiles (2 x 2 texels) pooled on each side when estimating a map's neighbour correlation: (2k+1)² tiles.
 NEIGHBOUR_POOL = 1
+#: Texels pooled on each side for the curvature under a map's Gauss-Newton step (``pooled_curvature``): the mean over
+#: (2k+1)² texels; 0: each texel's own. A texel's curvature is the mean of a few dozen probe products (a relative
+#: noise of at least 0.29 from 24), and the step's square divides by its square, so a texel whose curvature the
+#: probes happened to understate read as far from the optimum.
+DISTANCE_POOL = 1
+#: The same for the curvature of a map's information (its posterior variance); 0: each texel's own.
+INFORMATION_POOL = 0
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
 IDENTIFIABLE_SIGMA = 0.05
 #: The terms a sigma's variance is made of, as the report names them (``summarise``'s ``unidentifiable_by``):
@@ -316,6 +323,18 @@ def _pooled(values: np.ndarray, k: int) -> np.ndarray:
     c = np.pad(c, ((1, 0), (1, 0), (0, 0)))
     n = 2 * k + 1
     return c[n:, n:] - c[:-n, n:] - c[n:, :-n] + c[:-n, :-n]
+
+
+def pooled_curvature(curvature: np.ndarray, k: int) -> np.ndarray:
+    """A map's curvature (H, W, C), each texel's as the mean over the (2k+1)² texels around it (at the map's edges,
+    over the texels that exist; ``k`` = 0: its own), negative estimates as zero: the denominator of its Gauss-Newton
+    step (``DISTANCE_POOL``) and of its information (``INFORMATION_POOL``)."""
+    h = np.maximum(np.asarray(curvature, np.float64), 0.0)
+    if k <= 0 or h.ndim < 2:
+        return h
+    grid = h.reshape(*h.shape[:2], -1)
+    mean = _pooled(grid, k) / _pooled(np.ones((*grid.shape[:2], 1)), k)
+    return mean.reshape(h.shape)
 
 
 def neighbour_correlation(tile_curvature: np.ndarray, texel_curvature: np.ndarray) -> np.ndarray:
@@ -648,14 +667,18 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
             factor = heteroscedastic_factor(weighted[fp.key], jtj, noise)
             if float(np.sum(jtj)) > 0:
                 noise_factor[fp.key] = float(np.sum(weighted[fp.key]) / (np.sum(jtj) * noise))
-        posterior = tile_marginal_variance(jtj / (noise * factor), rho, 12.0 / span ** 2) * inflation.get(fp.key, 1.0)
+        informed = pooled_curvature(jtj, INFORMATION_POOL) if fp.kind == "map" else jtj
+        posterior = (tile_marginal_variance(informed / (noise * factor), rho, 12.0 / span ** 2) *
+                     inflation.get(fp.key, 1.0))
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
-        # was 7x smaller than its error). Capped at the prior's spread.
+        # was 7x smaller than its error). Capped at the prior's spread. Over a map's curvature pooled with its
+        # neighbours' (``pooled_curvature``): one texel's is too noisy to be squared in a denominator.
         pairs = [gradient[a][fp.key] * gradient[b][fp.key]
                  for a in range(GRADIENT_ESTIMATES) for b in range(a + 1, GRADIENT_ESTIMATES)]
-        step2 = np.maximum(np.mean(pairs, axis=0), 0.0) / np.maximum(jtj, 1e-30) ** 2
+        under_step = pooled_curvature(jtj, DISTANCE_POOL) if fp.kind == "map" else jtj
+        step2 = np.maximum(np.mean(pairs, axis=0), 0.0) / np.maximum(under_step, 1e-30) ** 2
         wander = 0.0
         if spread and spread.get(fp.key) is not None:
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
@@ -801,4 +824,5 @@ def warning_for(fp, figures: dict) -> str | None:
 __all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA", "SIGMA_TERMS",
            "UNIDENTIFIABLE_HINTS", "JOINT_GRID",
            "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks", "NEIGHBOUR_POOL", "tile_sums",
+           "DISTANCE_POOL", "INFORMATION_POOL", "pooled_curvature",
            "neighbour_correlation", "tile_marginal_variance", "material_groups"]
