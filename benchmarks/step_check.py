@@ -52,7 +52,7 @@ def load_fit(name: str, folder: Path, steps: int):
     answers = run.answers()
     if run.decayed is not None:
         decayed = {fp.key: run.decayed.estimate(fp.key) for fp in run._releasable()}
-        answers, _ = choose_released(run.problem, answers, decayed, max(16, 4 * run.settings.spp))
+        answers, _ = choose_released(run.problem, answers, decayed, run.judge_spp)
     return run.problem, answers, run.settings.spp
 
 

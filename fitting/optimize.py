@@ -81,6 +81,9 @@ METRICS_EVERY = 10
 FROZEN = os.environ.get("PBRFIT_FREEZE", "1") != "0"
 #: Steps in the running median that the divergence guard compares.
 MEDIAN_WINDOW = 25
+#: The judge's samples per pixel after the last step (the release's choice, the model selection and the refit):
+#: ``JUDGE_SPP_FACTOR`` times a step's, at least ``JUDGE_MIN_SPP``.
+JUDGE_MIN_SPP, JUDGE_SPP_FACTOR = 16, 4
 #: The report's warning for a fit run with ``fit.analysis = false``: its maps carry no sigma and no model choice.
 ANALYSIS_OFF = ("analysis off (fit.analysis = false): the maps are the optimiser's estimates, with no uncertainty "
                 "and no model chosen; run again with --resume and fit.analysis = true to analyse them")
@@ -221,6 +224,10 @@ class FitRun:
             return dict(self.final)
         return {key: self.latents.estimate(key) for key in self.latents.fitted}
 
+    @property
+    def judge_spp(self) -> int:
+        return max(JUDGE_MIN_SPP, JUDGE_SPP_FACTOR * self.settings.spp)
+
     def analyse(self):
         """After the last step: every texel's uncertainty, then the simplest model the views support
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
@@ -228,12 +235,11 @@ class FitRun:
         estimates = self.answers()
         if self.decayed is not None:  # each map decayed or released, as the views prefer (fitting/release.py)
             decayed = {fp.key: self.decayed.estimate(fp.key) for fp in self._releasable()}
-            estimates, self.release = choose_released(self.problem, estimates, decayed,
-                                                      max(16, 4 * self.settings.spp))
+            estimates, self.release = choose_released(self.problem, estimates, decayed, self.judge_spp)
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
-        judge_spp = max(16, 4 * self.settings.spp)
+        judge_spp = self.judge_spp
         chosen, selection, sigmas, terms = select_models(
             self.problem, estimates, found.sigma, judge_spp, found.constant_information, found.constant_sigma,
             refit_with={"loss_fn": self.loss_fn, "spp": judge_spp, "seed": self.settings.seed,

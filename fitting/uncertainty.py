@@ -123,9 +123,14 @@ NEIGHBOUR_POOL = 1
 #: Texels pooled on each side for the curvature under a map's Gauss-Newton step (``pooled_curvature``): the mean over
 #: (2k+1)² texels; 0: each texel's own. A texel's curvature is the mean of a few dozen probe products (a relative
 #: noise of at least 0.29 from 24), and the step's square divides by its square, so a texel whose curvature the
-#: probes happened to understate read as far from the optimum.
-DISTANCE_POOL = 1
-#: The same for the curvature of a map's information (its posterior variance); 0: each texel's own.
+#: probes happened to understate reads as far from the optimum (``benchmarks/step_check.py``). Off: measured, pooled
+#: it halved the distance's share and moved the identifiable fraction by under 2 points, but the region models,
+#: which weigh the map's texels by their sigma, came out further from the truth (docs/fitting.md, "The step's
+#: curvature pooled").
+DISTANCE_POOL = 0
+#: The same for the curvature of a map's information (its posterior variance); 0: each texel's own. Off: measured,
+#: pooled it made the best-seen texels of a smooth roughness more overconfident still (docs/fitting.md, "The step's
+#: curvature pooled").
 INFORMATION_POOL = 0
 #: A texel is *identifiable* when its sigma is at most this fraction of its range.
 IDENTIFIABLE_SIGMA = 0.05
@@ -673,8 +678,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # How far the answer may still be from the data's optimum: the diagonal Gauss-Newton step
         # (J^T r) / (J^T J), its square estimated by the product of two independent gradients (an optimiser
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
-        # was 7x smaller than its error). Capped at the prior's spread. Over a map's curvature pooled with its
-        # neighbours' (``pooled_curvature``): one texel's is too noisy to be squared in a denominator.
+        # was 7x smaller than its error). Capped at the prior's spread. ``DISTANCE_POOL``: over the curvature
+        # pooled with the texel's neighbours' (``pooled_curvature``).
         pairs = [gradient[a][fp.key] * gradient[b][fp.key]
                  for a in range(GRADIENT_ESTIMATES) for b in range(a + 1, GRADIENT_ESTIMATES)]
         under_step = pooled_curvature(jtj, DISTANCE_POOL) if fp.kind == "map" else jtj

@@ -211,11 +211,11 @@ def test_the_neighbour_correlation_reads_the_tiles_curvature_against_its_texels(
     np.testing.assert_allclose(tile_sums(np.arange(6.0).reshape(2, 3, 1))[..., 0], [[0 + 1 + 3 + 4, 2 + 5]])
 
 
-def test_the_steps_curvature_is_pooled_so_a_texel_the_probes_understate_does_not_read_as_far_off():
+def test_a_pooled_curvature_keeps_a_texel_the_probes_understate_from_reading_as_far_off():
     """The Gauss-Newton step's square divides by the curvature's square: over one texel's estimate (a mean of 24
     noisy probe products) it overstates a true step, over the mean of its 3 x 3 neighbours much less. Pooling keeps a
     constant curvature, reads only the texels that exist at the map's edges, and takes a negative estimate as none."""
-    from fitting.uncertainty import DISTANCE_POOL, pooled_curvature
+    from fitting.uncertainty import pooled_curvature
 
     rng = np.random.default_rng(11)
     true_h, true_step = 4.0, 0.05
@@ -225,9 +225,9 @@ def test_the_steps_curvature_is_pooled_so_a_texel_the_probes_understate_does_not
                     axis=0)
     step2 = (true_step * true_h) ** 2  # the squared gradient (its pairwise product's mean)
     own = np.median(step2 / np.maximum(pooled_curvature(noisy, 0), 1e-30) ** 2)
-    pooled = np.median(step2 / np.maximum(pooled_curvature(noisy, DISTANCE_POOL), 1e-30) ** 2)
+    pooled = np.median(step2 / np.maximum(pooled_curvature(noisy, 1), 1e-30) ** 2)
     over = np.mean(step2 / np.maximum(pooled_curvature(noisy, 0), 1e-30) ** 2 > (2 * true_step) ** 2)
-    over_pooled = np.mean(step2 / np.maximum(pooled_curvature(noisy, DISTANCE_POOL), 1e-30) ** 2 > (2 * true_step) ** 2)
+    over_pooled = np.mean(step2 / np.maximum(pooled_curvature(noisy, 1), 1e-30) ** 2 > (2 * true_step) ** 2)
     assert abs(np.sqrt(pooled) / true_step - 1) < 0.1 and over_pooled < 0.01, (pooled, over_pooled)
     assert over > 5 * max(over_pooled, 1e-3), (over, over_pooled)  # the per-texel ones often read twice the step
     assert own > 0 and np.isfinite(own)
