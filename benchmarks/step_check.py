@@ -57,11 +57,10 @@ def load_fit(name: str, folder: Path, steps: int):
 
 
 def gradients_and_curvature(problem, answers, spp: int, probes: int, estimates: int = 3):
-    """Independent estimates of ``Jᵀr`` (as the analysis renders them) and the probes' diagonal ``JᵀJ``."""
-    import drjit as dr
+    """Independent estimates of ``Jᵀr`` and the probes' diagonal ``JᵀJ``, rendered as the analysis renders them."""
     import mitsuba as mi
 
-    from fitting.uncertainty import _grad_of, _leaves
+    from fitting.uncertainty import _leaves, probe_gradients, residual_gradient
 
     shapes = {fp.key: np.shape(answers[fp.key]) for fp in problem.fitted}
     leaves = _leaves(problem, answers)
@@ -72,29 +71,15 @@ def gradients_and_curvature(problem, answers, spp: int, probes: int, estimates: 
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
         for e in range(estimates):
-            seed = 40_000 + 31 * v + 2 * e
-            image = mi.render(problem.scene, problem.params, sensor=sensor, spp=4 * spp, seed=seed, seed_grad=seed + 1)
-            r = image - target
-            dr.backward(0.5 * dr.sum(dr.square(r).array))
-            r = np.asarray(dr.detach(r).numpy(), np.float64)
+            r, found = residual_gradient(problem, leaves, shapes, sensor, target, 4 * spp, 40_000 + 31 * v + 2 * e)
             residual, count = residual + float(np.sum(r * r)), count + r.size
-            for fp in problem.fitted:
-                gradients[e][fp.key] += _grad_of(fp, leaves[fp.key], shapes[fp.key])
-            for leaf in leaves.values():
-                dr.clear_grad(leaf)
+            for key, value in found.items():
+                gradients[e][key] += value
         for p in range(probes):
             z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
-            pair = []
-            for half in range(2):
-                seed = 1000 + 97 * v + 13 * p
-                image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=seed,
-                                  seed_grad=seed + 500_000 + half)
-                dr.backward(dr.sum((image * z).array))
-                pair.append({fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted})
-                for leaf in leaves.values():
-                    dr.clear_grad(leaf)
-            for fp in problem.fitted:
-                curvature[fp.key] += pair[0][fp.key] * pair[1][fp.key] / probes
+            pair = probe_gradients(problem, leaves, shapes, sensor, [z, z], spp, 1000 + 97 * v + 13 * p)
+            for key in curvature:
+                curvature[key] += pair[0][key] * pair[1][key] / probes
     return leaves, gradients, curvature, residual / max(count, 1)
 
 

@@ -265,6 +265,32 @@ def _leaves(problem, answers: dict):
     return leaves
 
 
+def residual_gradient(problem, leaves, shapes, sensor, target, spp: int, seed: int) -> tuple:
+    """(residual (H, W, C) numpy, {key: J^T r}): one render of ``sensor`` at the answer the ``leaves`` hold (seeds
+    ``seed`` and ``seed + 1`` for its adjoint) and the gradient of half its squared residual."""
+    image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
+    r = image - target
+    dr.backward(0.5 * dr.sum(dr.square(r).array))
+    found = {fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted}
+    for leaf in leaves.values():
+        dr.clear_grad(leaf)
+    return np.asarray(dr.detach(r).numpy(), np.float64), found
+
+
+def probe_gradients(problem, leaves, shapes, sensor, probe_images, spp: int, seed: int) -> list:
+    """[{key: J^T p}] for each probe image ``p``: renders at one primal seed (``seed``) with independent adjoint
+    seeds, so that the products of two estimates carry no Monte Carlo noise of their own on average."""
+    found = []
+    for half, probe in enumerate(probe_images):
+        image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=seed,
+                          seed_grad=seed + 500_000 + half)
+        dr.backward(dr.sum((image * probe).array))
+        found.append({fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted})
+        for leaf in leaves.values():
+            dr.clear_grad(leaf)
+    return found
+
+
 def _grad_of(fp, leaf, shape) -> np.ndarray:
     """d/d(answer) from the scene leaf's gradient, reshaped like the answer (a constant sums its 2 x 2 map)."""
     g = np.asarray(dr.grad(leaf).numpy(), np.float64)
@@ -560,18 +586,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         target = problem.target_tensors[v]
         renders = []
         for half in range(GRADIENT_ESTIMATES):
-            s = 40_000 + 31 * v + 2 * half
-            image = mi.render(problem.scene, problem.params, sensor=sensor, spp=4 * spp, seed=s, seed_grad=s + 1)
-            r = image - target
-            dr.backward(0.5 * dr.sum(dr.square(r).array))
-            r = np.asarray(dr.detach(r).numpy(), np.float64)
+            r, found = residual_gradient(problem, leaves, shapes, sensor, target, 4 * spp, 40_000 + 31 * v + 2 * half)
             renders.append(r)
             residual += float(np.sum(r * r))
             count += r.size
-            for fp in problem.fitted:
-                gradient[half][fp.key] += _grad_of(fp, leaves[fp.key], shapes[fp.key])
-            for leaf in leaves.values():
-                dr.clear_grad(leaf)
+            for key, value in found.items():
+                gradient[half][key] += value
         # The evaluation's own render noise is in those residuals but not in the targets' relation to the
         # answer: take it out (half the mean squared difference of two independent renders).
         render_noise += 0.5 * float(np.sum((renders[0] - renders[1]) ** 2)) * GRADIENT_ESTIMATES
@@ -590,18 +610,10 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                 problem.put(leaves, _widths(problem, leaves))
         for k in range(probes):
             z = mi.TensorXf(rng.choice(np.array([-1.0, 1.0], np.float32), size=tuple(target.shape)))
-            grads = []
             # Two independent adjoint estimates of J^T z and, with each pixel's noise, a third of J^T (s² z): the
             # product of the first two estimates sum_p J_p², of either with the third sum_p J_p² s_p² (z² = 1).
             probe_images = [z, z] + ([z * noise_tensor] if HETEROSCEDASTIC else [])
-            for half, probe in enumerate(probe_images):
-                s = 1000 + 97 * v + 13 * k
-                image = mi.render(problem.scene, problem.params, sensor=sensor, spp=spp, seed=s,
-                                  seed_grad=s + 500_000 + half)
-                dr.backward(dr.sum((image * probe).array))
-                grads.append({fp.key: _grad_of(fp, leaves[fp.key], shapes[fp.key]) for fp in problem.fitted})
-                for leaf in leaves.values():
-                    dr.clear_grad(leaf)
+            grads = probe_gradients(problem, leaves, shapes, sensor, probe_images, spp, 1000 + 97 * v + 13 * k)
             for key in curvature:
                 curvature[key] += grads[0][key] * grads[1][key] / probes
                 if HETEROSCEDASTIC:
@@ -829,5 +841,5 @@ def warning_for(fp, figures: dict) -> str | None:
 __all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDENTIFIABLE_SIGMA", "SIGMA_TERMS",
            "UNIDENTIFIABLE_HINTS", "JOINT_GRID",
            "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks", "NEIGHBOUR_POOL", "tile_sums",
-           "DISTANCE_POOL", "INFORMATION_POOL", "pooled_curvature",
+           "DISTANCE_POOL", "INFORMATION_POOL", "pooled_curvature", "residual_gradient", "probe_gradients",
            "neighbour_correlation", "tile_marginal_variance", "material_groups"]
