@@ -139,7 +139,11 @@ def main(argv=None) -> int:
     parser.add_argument("--probes", type=int, default=4, help="random probes per view for the diagonal (analysis: 4)")
     parser.add_argument("--results", type=Path, default=None, help="folder for step_check.json")
     args = parser.parse_args(argv)
-    found = check(args.case, args.fits / args.case, args.steps, args.probes)
+    folder = args.fits / args.case
+    if not (folder / "checkpoint").is_dir():
+        raise SystemExit(f"pbrfit: error: {folder}: no fit checkpoint here (--fits is the --out folder of "
+                         "benchmarks/corpus.py, which holds one folder per case)")
+    found = check(args.case, folder, args.steps, args.probes)
     for name, entry in found["maps"].items():
         for label in ("own", "pooled"):
             e = entry[label]

@@ -161,6 +161,15 @@ def test_a_reanalysis_takes_the_variant_its_fits_ran_with_and_names_a_bad_one(tm
     assert not (tmp_path / "out").exists(), "nothing written for a refused command"
 
 
+def test_the_step_check_names_a_folder_without_a_fit_and_writes_nothing(tmp_path):
+    from benchmarks import step_check
+
+    (tmp_path / "dark").mkdir()
+    with pytest.raises(SystemExit, match=r"dark: no fit checkpoint here"):
+        step_check.main(["--fits", str(tmp_path), "--case", "dark", "--steps", "10", "--results", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
 def test_the_rows_are_counted_against_the_issues_targets():
     from benchmarks import corpus as runner
 
