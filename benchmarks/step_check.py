@@ -42,18 +42,13 @@ def load_fit(name: str, folder: Path, steps: int):
     from fitting.optimize import CHECKPOINT_NAME, FitRun, _Writer, fingerprint
     from fitting.outputs import OutputFolder
     from fitting.problem import Problem
-    from fitting.release import choose_released
 
     config = config_from_dict(case_table(case(name), 120, steps, None))
     out = OutputFolder(folder, True, False)
     meta, arrays = _Writer(out, fingerprint(config)).read_checkpoint(config)
     run = FitRun(Problem.build(config, cached_targets=out.read_targets(*meta["target_counts"])))
     run.restore(meta, arrays, out.checkpoint_dir / CHECKPOINT_NAME)
-    answers = run.answers()
-    if run.decayed is not None:
-        decayed = {fp.key: run.decayed.estimate(fp.key) for fp in run._releasable()}
-        answers, _ = choose_released(run.problem, answers, decayed, run.judge_spp)
-    return run.problem, answers, run.settings.spp
+    return run.problem, run.released_estimates(), run.settings.spp
 
 
 def gradients_and_curvature(problem, answers, spp: int, probes: int, estimates: int = 3):

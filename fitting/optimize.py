@@ -228,14 +228,20 @@ class FitRun:
     def judge_spp(self) -> int:
         return max(JUDGE_MIN_SPP, JUDGE_SPP_FACTOR * self.settings.spp)
 
+    def released_estimates(self) -> dict:
+        """The answers the analysis starts from: each map decayed or released, as the views prefer
+        (fitting/release.py; the choice goes into ``self.release``)."""
+        estimates = self.answers()
+        if self.decayed is not None:
+            decayed = {fp.key: self.decayed.estimate(fp.key) for fp in self._releasable()}
+            estimates, self.release = choose_released(self.problem, estimates, decayed, self.judge_spp)
+        return estimates
+
     def analyse(self):
         """After the last step: every texel's uncertainty, then the simplest model the views support
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
-        estimates = self.answers()
-        if self.decayed is not None:  # each map decayed or released, as the views prefer (fitting/release.py)
-            decayed = {fp.key: self.decayed.estimate(fp.key) for fp in self._releasable()}
-            estimates, self.release = choose_released(self.problem, estimates, decayed, self.judge_spp)
+        estimates = self.released_estimates()
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
                                   spread=spread)
