@@ -82,22 +82,14 @@ def curvature_along(problem, leaves, fp, direction_a, direction_b, spp: int) -> 
     """``aᵀ H b`` summed over the fitted views: the tangent images of ``a`` and ``b`` from independent renders."""
     import mitsuba as mi
 
-    from fitting.forward import tangent_image
-    from fitting.uncertainty import _widths
+    from fitting.uncertainty import _widths, tangent_along
 
-    import drjit as dr
-
+    shape = tuple(leaves[fp.key].shape)
+    a, b = (mi.TensorXf(np.ascontiguousarray(d.reshape(shape), np.float32)) for d in (direction_a, direction_b))
     total = 0.0
     for v, sensor in enumerate(problem.sensors):
-        images = []
-        for direction, seed in ((direction_a, 70_000 + 31 * v), (direction_b, 71_000 + 31 * v)):
-            fresh = type(leaves[fp.key])(dr.detach(leaves[fp.key]))
-            dr.enable_grad(fresh)
-            others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
-            problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
-            tangent = mi.TensorXf(np.ascontiguousarray(direction.reshape(tuple(fresh.shape)), np.float32))
-            images.append(tangent_image(problem, [(fresh, tangent)], sensor, spp, seed))
-        total += float(np.sum(images[0] * images[1]))
+        total += float(np.sum(tangent_along(problem, leaves, fp, a, sensor, spp, 70_000 + 31 * v) *
+                              tangent_along(problem, leaves, fp, b, sensor, spp, 71_000 + 31 * v)))
     problem.put(leaves, _widths(problem, leaves))
     return total
 

@@ -462,19 +462,24 @@ def _widths(problem, leaves) -> dict:
             if fp.kind == "map" and isinstance(leaves[fp.key], mi.TensorXf)}
 
 
+def tangent_along(problem, leaves, fp, direction, sensor, spp, seed) -> np.ndarray:
+    """One render's tangent image (H, W, C) of moving ``fp``'s leaf along ``direction`` (a Dr.Jit value of the
+    leaf's type), every other parameter held without derivatives. The scene is left with a fresh copy of the leaf
+    in it: the caller puts its ``leaves`` back (``problem.put``) when done."""
+    leaf = leaves[fp.key]
+    # A fresh leaf in the scene; only this parameter tracks derivatives: the others go in detached,
+    # or forward mode would walk their edges into the scene too.
+    fresh = type(leaf)(dr.detach(leaf))
+    dr.enable_grad(fresh)
+    others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
+    problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
+    return tangent_image(problem, [(fresh, direction)], sensor, spp, seed)
+
+
 def _tangent_pair(problem, leaves, fp, direction, sensor, spp, seed) -> list:
     """Two independent renders' tangent images (H, W, C) of moving ``fp``'s leaf along ``direction`` (a Dr.Jit value
     of the leaf's type), every other parameter held without derivatives."""
-    leaf = leaves[fp.key]
-    tangents = []
-    for half in range(2):
-        # A fresh leaf in the scene; only this parameter tracks derivatives: the others go in detached,
-        # or forward mode would walk their edges into the scene too.
-        fresh = type(leaf)(dr.detach(leaf))
-        dr.enable_grad(fresh)
-        others = {key: dr.detach(value) for key, value in leaves.items() if key != fp.key}
-        problem.put({fp.key: fresh, **others}, _widths(problem, leaves))
-        tangents.append(tangent_image(problem, [(fresh, direction)], sensor, spp, seed + 2 * half))
+    tangents = [tangent_along(problem, leaves, fp, direction, sensor, spp, seed + 2 * half) for half in range(2)]
     problem.put(leaves, _widths(problem, leaves))
     return tangents
 
@@ -842,4 +847,5 @@ __all__ = ["texel_uncertainty", "summarise", "warning_for", "Uncertainty", "IDEN
            "UNIDENTIFIABLE_HINTS", "JOINT_GRID",
            "JOINT_INFLATION", "coupled_maps", "inflation_from_blocks", "NEIGHBOUR_POOL", "tile_sums",
            "DISTANCE_POOL", "INFORMATION_POOL", "pooled_curvature", "residual_gradient", "probe_gradients",
+           "tangent_along",
            "neighbour_correlation", "tile_marginal_variance", "material_groups"]
