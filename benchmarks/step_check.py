@@ -37,17 +37,10 @@ import numpy as np  # noqa: E402
 def load_fit(name: str, folder: Path, steps: int):
     """The corpus case's problem and the fit's answers (as its analysis starts from them), read from its folder."""
     from corpus import case_table
-    from fitting import config_from_dict
+    from fitting import config_from_dict, open_fit
     from fitting.corpus import case
-    from fitting.optimize import CHECKPOINT_NAME, FitRun, _Writer, fingerprint
-    from fitting.outputs import OutputFolder
-    from fitting.problem import Problem
 
-    config = config_from_dict(case_table(case(name), 120, steps, None))
-    out = OutputFolder(folder, True, False)
-    meta, arrays = _Writer(out, fingerprint(config)).read_checkpoint(config)
-    run = FitRun(Problem.build(config, cached_targets=out.read_targets(*meta["target_counts"])))
-    run.restore(meta, arrays, out.checkpoint_dir / CHECKPOINT_NAME)
+    run = open_fit(config_from_dict(case_table(case(name), 120, steps, None)), folder)
     return run.problem, run.released_estimates(), run.settings.spp
 
 

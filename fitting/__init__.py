@@ -1,6 +1,7 @@
 """pbrfit's inverse rendering: recover material maps from target renders.
 
-``fit(config) -> FitResult`` with ``config = load_config("fit.toml")``; the
+``fit(config) -> FitResult`` with ``config = load_config("fit.toml")``, and ``open_fit(config, folder)`` for a
+finished fit as its folder holds it (``fitting.optimize.open_fit``); the
 parts (problem, parameters, latents, step, state, outputs) are separate
 modules, and ``fitting/optimize.py`` is the short loop over them. See
 docs/fitting.md and docs/architecture.md.
@@ -15,13 +16,14 @@ except Exception as _error:  # materials.BackendError: no usable libLLVM, a bad 
 else:
     _startup_error = None
     from .config import ConfigError, FitConfig, FitSettings, SceneConfig, TargetConfig, config_from_dict, load_config
-    from .optimize import FitResult, fit
+    from .optimize import FitResult, fit, open_fit
     from .problem import Problem
     from .state import FitError
 
 _LIBRARY = {"ConfigError": "config", "FitConfig": "config", "FitSettings": "config", "SceneConfig": "config",
             "TargetConfig": "config", "config_from_dict": "config", "load_config": "config",
-            "FitError": "state", "FitResult": "optimize", "fit": "optimize", "Problem": "problem"}
+            "FitError": "state", "FitResult": "optimize", "fit": "optimize", "open_fit": "optimize",
+            "Problem": "problem"}
 
 
 def __getattr__(name):
@@ -41,5 +43,5 @@ def demo_fit(out_dir, seconds: float = 60) -> dict:
     return _demo(out_dir, seconds=seconds)
 
 
-__all__ = ["fit", "FitConfig", "FitSettings", "SceneConfig", "TargetConfig", "FitResult", "FitError",
+__all__ = ["fit", "open_fit", "FitConfig", "FitSettings", "SceneConfig", "TargetConfig", "FitResult", "FitError",
            "ConfigError", "Problem", "load_config", "config_from_dict", "demo_fit"]

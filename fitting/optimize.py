@@ -63,10 +63,12 @@ from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
                       write_side_by_side, write_truth_and_error, write_uncertainty)
 from .problem import Problem
+from .regions import partitions
 from .release import choose_released
 from .resample import level_for
 from .select import select_models
-from .uncertainty import summarise, texel_uncertainty, warning_for
+from . import uncertainty
+from .uncertainty import region_distances, summarise, texel_uncertainty, warning_for
 from .state import (CHECKPOINT_NAME, FitError, FitState, check_arrays, read_checkpoint, thinned,
                     write_checkpoint)
 from .step import ViewLoss, render_loss, render_view_losses, step_views
@@ -243,14 +245,21 @@ class FitRun:
         t0 = time.perf_counter()
         estimates = self.released_estimates()
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
+        # The regions each map's simpler models are built on: their own steps are measured with the texels'.
+        offered = {fp.key: partitions(self.problem, fp, estimates) for fp in self.problem.fitted
+                   if fp.kind == "map" and not fp.offset_invariant}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
-                                  spread=spread)
+                                  spread=spread, partitions=offered)
         judge_spp = self.judge_spp
         chosen, selection, sigmas, terms = select_models(
             self.problem, estimates, found.sigma, judge_spp, found.constant_information, found.constant_sigma,
             refit_with={"loss_fn": self.loss_fn, "spp": judge_spp, "seed": self.settings.seed,
                         "lr": self.settings.constant_lr, "frozen": FROZEN},
-            whole_variance=found.coupled_whole_variance(), terms=found.terms, constant_terms=found.constant_terms)
+            whole_variance=found.coupled_whole_variance(), terms=found.terms, constant_terms=found.constant_terms,
+            offered=offered)
+        if uncertainty.REGION_DISTANCE:  # read here, so that a reanalysis can turn it off
+            sigmas, terms = self._with_region_distance(chosen, selection, sigmas, terms, offered,
+                                                       found.region_curvature or {})
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
         self.sigma_terms = dict(terms)
         self.inflation = {key: float(np.median(value)) for key, value in found.inflation.items()}
@@ -264,6 +273,29 @@ class FitRun:
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or [])
         self.analysis_seconds = time.perf_counter() - t0
+
+    def _with_region_distance(self, chosen, selection, sigmas, terms, offered, curvature) -> tuple[dict, dict]:
+        """The sigmas and terms of the maps answered by regions, widened by how far each region's constant is from
+        the views' optimum at the answer (``uncertainty.region_distances``), capped at the prior's spread."""
+        picks = {}
+        for fp in self.problem.fitted:
+            name = selection.get(fp.name, {}).get("regions")
+            if selection.get(fp.name, {}).get("model") != "regions" or name not in curvature.get(fp.key, {}):
+                continue
+            partition = next(p for p in offered[fp.key] if p.name == name)
+            picks[fp.key] = (partition.labels, curvature[fp.key][name])
+        if not picks:
+            return sigmas, terms
+        distance = region_distances(self.problem, chosen, picks, self.settings.spp, self.settings.seed)
+        sigmas, terms = dict(sigmas), dict(terms)
+        for fp in self.problem.fitted:
+            if fp.key in distance:
+                prior = (fp.mapping.hi - fp.mapping.lo) ** 2 / 12.0
+                sigmas[fp.key] = np.sqrt(np.minimum(np.asarray(sigmas[fp.key], np.float64) ** 2 + distance[fp.key],
+                                                    prior))
+                if fp.key in terms:
+                    terms[fp.key] = dict(terms[fp.key], distance=terms[fp.key].get("distance", 0.0) + distance[fp.key])
+        return sigmas, terms
 
     def _releasable(self) -> list:
         return [fp for fp in self.problem.fitted if fp.kind == "map"]
@@ -494,15 +526,10 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
     folder = OutputFolder(out_dir, resume, overwrite) if out_dir is not None else None
     writer = _Writer(folder, fingerprint(config))
     with writer:
-        meta, arrays = writer.read_checkpoint(config) if resume else (None, None)
-        cached = folder.read_targets(*meta["target_counts"]) if resume else None
-        run = FitRun(Problem.build(config, cached_targets=cached), grad_hook)
         if resume:
-            if meta["targets"] != run.problem.digest:
-                raise FitError(f"{folder.path}: the targets differ from those the checkpoint was made with; "
-                               "start again without --resume")
-            run.restore(meta, arrays, folder.checkpoint_dir / CHECKPOINT_NAME)
+            run = _restored(config, folder, grad_hook)
         else:
+            run = FitRun(Problem.build(config), grad_hook)
             run.start()
             writer.targets(run.problem)
         _compile(run, folder)
@@ -540,6 +567,25 @@ def fit(config: FitConfig, out_dir=None, resume: bool = False, *, overwrite: boo
     answers = run.answers()
     return FitResult(status, message, {fp.name: answers[fp.key] for fp in run.problem.fitted},
                      report, folder.path if folder else None, run.problem.fitted)
+
+
+def open_fit(config: FitConfig, out_dir) -> FitRun:
+    """The fit in ``out_dir`` as its checkpoint left it, without a step or its analysis: its problem built on the
+    targets it saved (nothing rendered for them), its latents, optimiser state and step restored. For studies of a
+    finished fit (``run.answers()``, ``run.released_estimates()``, ``run.problem``); nothing is written. The same
+    checks as a resume: ``FitError`` naming the folder where it holds no checkpoint, or one of another ``config``
+    (only the budget may differ) or of other targets."""
+    return _restored(config, OutputFolder(out_dir, resume=True))
+
+
+def _restored(config: FitConfig, folder: OutputFolder, grad_hook=None) -> FitRun:
+    meta, arrays = _Writer(folder, fingerprint(config)).read_checkpoint(config)
+    run = FitRun(Problem.build(config, cached_targets=folder.read_targets(*meta["target_counts"])), grad_hook)
+    if meta["targets"] != run.problem.digest:
+        raise FitError(f"{folder.path}: the targets differ from those the checkpoint was made with; "
+                       "start again without --resume")
+    run.restore(meta, arrays, folder.checkpoint_dir / CHECKPOINT_NAME)
+    return run
 
 
 def _interrupted(run: FitRun, folder) -> tuple[str, str]:
@@ -731,4 +777,4 @@ class _Writer:
         return report
 
 
-__all__ = ["fit", "FitResult", "FitError", "FitRun", "schedule", "fingerprint"]
+__all__ = ["fit", "open_fit", "FitResult", "FitError", "FitRun", "schedule", "fingerprint"]

@@ -152,12 +152,13 @@ class Candidate:
 
 
 def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, whole_variance=None,
-                   terms=None, constant_terms=None) -> list:
+                   terms=None, constant_terms=None, offered=None) -> list:
     """The candidates of one parameter, most complex first (see the module docstring). ``whole_variance``
     {key: (C,)}: the information's variance of the parameter moved as a whole, coupled with its material's
     others (``fitting.uncertainty``): the floor of its regions' variances (``fit_regions``). ``terms`` {term:
     variance like ``sigma``} and ``constant_terms`` {term: (C,)}: what the map's sigma and one value's sigma are
-    made of (``fitting.uncertainty.Uncertainty.terms``), carried into each candidate's ``terms``."""
+    made of (``fitting.uncertainty.Uncertainty.terms``), carried into each candidate's ``terms``. ``offered``
+    [Partition]: the partitions its regions are built on (None: ``fitting.regions.partitions``)."""
     answer = np.asarray(answer, np.float64)
     start = start_like(problem, fp, answer.shape)
     prior = np.full(answer.shape, (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0))
@@ -178,7 +179,8 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
                                  f"{shape[0]}x{shape[1]}, coarser", resolution=shape, terms=coarse_terms))
     if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
         return [fine] + coarser + [held]
-    models = [fit_regions(partition, answer, sigma, lo, hi, whole) for partition in partitions(problem, fp, answers)]
+    offered = partitions(problem, fp, answers) if offered is None else offered
+    models = [fit_regions(partition, answer, sigma, lo, hi, whole) for partition in offered]
     regions = []
     for model in models:
         region_answer, region_sigma = model.as_map()
@@ -213,7 +215,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
 def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None,
                   value_sigma: dict | None = None, refit_with: dict | None = None,
                   whole_variance: dict | None = None, terms: dict | None = None,
-                  constant_terms: dict | None = None) -> tuple[dict, dict, dict, dict]:
+                  constant_terms: dict | None = None, offered: dict | None = None) -> tuple[dict, dict, dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
     sigma {key: array} of the chosen answers, {key: {term: variance}} what those sigmas are made of).
 
@@ -227,7 +229,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     parameter is held at its start; ``value_sigma`` {key: (C,)}: the sigma of a constant answer (defaults to
     ``constant_sigma``); ``refit_with`` {"loss_fn", "spp", "seed", "lr"}: refit the chosen models of few degrees
     of freedom on the fitted views (``fitting.refine``), kept where the judge finds them no worse. Last, each region
-    of a metallic-roughness material has its other explanation judged (``fitting.flips``)."""
+    of a metallic-roughness material has its other explanation judged (``fitting.flips``). ``offered`` {key:
+    [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``)."""
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
     no_evidence = {}
     for fp in problem.fitted:
@@ -237,7 +240,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
     options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma,
-                                      whole_variance, (terms or {}).get(fp.key), (constant_terms or {}).get(fp.key))
+                                      whole_variance, (terms or {}).get(fp.key), (constant_terms or {}).get(fp.key),
+                                      (offered or {}).get(fp.key))
                for fp in problem.fitted}
     judge = HeldOutJudge(problem, spp)
     chosen = {fp.key: options[fp.key][0] for fp in problem.fitted}

@@ -118,6 +118,15 @@ COUPLING_POOL = 1
 #: One value of a parameter is also coupled with its material's maps scaled, each texel by its own value, from exact
 #: tangents (``WholeTrades``); False: only with the others moved as wholes (the probes' block).
 RELATIVE_TRADES = True
+#: A map answered by constants per region (``fitting.regions``) is also as uncertain as each region's own
+#: Gauss-Newton step at the answer (``region_distances``): the regions' least squares average their texels' distances
+#: as if independent, and a lag the region shares does not average away (measured: the metal of WaterBottle fitted
+#: with its base colour, 0.97 where the truth is 0.99, its sigma 0.006, 8 % of its texels within 2 sigma;
+#: docs/fitting.md, "A region's own distance"). False: the regions' sigma without it, as before.
+REGION_DISTANCE = True
+#: Texels apart (each way) whose probe products count towards a region's curvature (``_neighbour_products``): a
+#: pixel's samples blend texels within its footprint, wider than one texel where the texels are smaller than it.
+REGION_NEIGHBOURS = 2
 #: Tiles (2 x 2 texels) pooled on each side when estimating a map's neighbour correlation: (2k+1)² tiles.
 NEIGHBOUR_POOL = 1
 #: Texels pooled on each side for the curvature under a map's Gauss-Newton step (``pooled_curvature``): the mean over
@@ -178,6 +187,9 @@ class Uncertainty:
     terms: dict = None
     #: key -> {term: (C,)}: the same for ``constant_sigma``
     constant_terms: dict = None
+    #: key -> {partition name: (R, C)}: the curvature of moving each region's texels together (``_region_curvature``),
+    #: for the distance of a region model's constants from the optimum (``region_distances``)
+    region_curvature: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -539,11 +551,13 @@ def _whole_sums(gradient: np.ndarray, channels: int) -> np.ndarray:
 
 
 def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
-                      spread: dict | None = None) -> Uncertainty:
+                      spread: dict | None = None, partitions: dict | None = None) -> Uncertainty:
     """Sigma of every fitted texel around ``answers`` {key: physical array}; see the module docstring.
 
     ``spread`` {key: array}: the optimiser's iterates' standard deviation around the answer (their average);
-    the average itself still wanders by ``AVERAGE_WANDER`` of it, which is added to the statistical spread."""
+    the average itself still wanders by ``AVERAGE_WANDER`` of it, which is added to the statistical spread.
+    ``partitions`` {key: [fitting.regions.Partition]}: the regions a map's simpler models will be built on, whose
+    curvature as wholes is measured too (``Uncertainty.region_curvature``)."""
     import time
 
     t0 = time.perf_counter()
@@ -586,6 +600,10 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # sum_p J_p² s_p², each pixel's own noise (``heteroscedastic_factor``): per texel and per parameter as a whole.
     weighted = {key: np.zeros(shape) for key, shape in shapes.items()}
     weighted_c = {key: np.zeros(channels[key]) for key in shapes}
+    # Each offered region moved as one value: (key, partition name) -> shares (texels, R), and the probes' products
+    # of its texels and their neighbours, the curvature of that direction (``_neighbour_products``).
+    region_shares = _region_shares(problem, shapes, partitions) if REGION_DISTANCE else {}
+    region_curvature = {pair: np.zeros((F.shape[1], channels[pair[0]])) for pair, F in region_shares.items()}
     refused = None
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
@@ -625,6 +643,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                     weighted[key] += 0.5 * (grads[0][key] + grads[1][key]) * grads[2][key] / probes
             for key in tiles:
                 tiles[key] += tile_sums(grads[0][key]) * tile_sums(grads[1][key]) / probes
+            for (key, name), F in region_shares.items():
+                product = _neighbour_products(F, grads[0][key], grads[1][key]) / probes
+                region_curvature[(key, name)] += product
             for fp in problem.fitted:  # the probes' estimate of the same, should forward mode be refused
                 probed_c[fp.key] += (_whole_sums(grads[0][fp.key], fp.channels) *
                                      _whole_sums(grads[1][fp.key], fp.channels) / probes)
@@ -727,8 +748,93 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if fp.kind == "constant":  # one value: its exact direction beats the random probes
             sigma[fp.key] = constant[fp.key].reshape(shapes[fp.key])
             terms[fp.key] = {name: value.reshape(shapes[fp.key]) for name, value in constant_terms[fp.key].items()}
+    region_curves = {}
+    for (key, name), F in region_shares.items():
+        diagonal = F.T @ np.maximum(curvature[key], 0.0).reshape(-1, channels[key])
+        region_curves.setdefault(key, {})[name] = _region_curvature(region_curvature[(key, name)], diagonal)
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor, relative_inflation, terms, constant_terms)
+                       whole_inflation, notes, noise_factor, relative_inflation, terms, constant_terms, region_curves)
+
+
+def _neighbour_products(shares: np.ndarray, a: np.ndarray, b: np.ndarray,
+                        radius: int = REGION_NEIGHBOURS) -> np.ndarray:
+    """(R, C): for each region (``shares`` (texels, R) of the map grid of ``a``, ``b`` (h, w, C), two independent
+    probe gradients), the sum over its pairs of texels at most ``radius`` apart of ``a_t b_t'`` (symmetrised): an
+    estimate of the curvature of moving the region together, ``1ᵀ H 1``, that keeps only the pairs that can share
+    a pixel. The product of the two region sums would be the same in expectation, but it carries every far pair's
+    Monte Carlo noise as well (on WaterBottle's small roughness regions it came out negative)."""
+    from scipy.ndimage import uniform_filter
+
+    h, w, channels = a.shape
+    masks = shares.reshape(h, w, -1, 1)
+    size = 2 * radius + 1
+    out = 0.0
+    for x, y in ((a, b), (b, a)):
+        near = uniform_filter(masks * y[:, :, None, :], size=(size, size, 1, 1), mode="constant") * size * size
+        out = out + 0.5 * np.sum(masks * x[:, :, None, :] * near, axis=(0, 1))
+    return np.asarray(out).reshape(-1, channels)
+
+
+def _region_curvature(estimate: np.ndarray, diagonal: np.ndarray) -> np.ndarray:
+    """The curvature of moving each region's texels together: the probes' estimate (``_neighbour_products``), but
+    never less than the sum of the texels' own curvatures (``diagonal``). Each pixel's derivatives with respect to
+    the texels its lookup blends have one sign, so the diagonal is the least the curvature can be, where a region of
+    few texels can take the estimate's noise below it; where texels share pixels, moving them together bends the
+    loss more than their sum says (a region of 258 texels of WaterBottle's roughness: 1745 against 527), and a step
+    over the diagonal alone would be that much too long."""
+    return np.maximum(estimate, diagonal)
+
+
+def region_distances(problem, answers: dict, picks: dict, spp: int, seed: int = 0) -> dict:
+    """{key: variance like ``answers[key]``}: how far each constant of a map answered by regions is from the views'
+    optimum, measured at the answer itself (after the refit and the flips, whatever moved it): the region's own
+    Gauss-Newton step, its texels' gradients summed over the curvature of moving them together, squared by the
+    product of independent estimates (floored at zero; the optimum kept within the range); painted on the answer's
+    grid, zero outside every region.
+
+    ``picks`` {key: (labels (h, w) of the answer's grid, curvature (R, C): ``Uncertainty.region_curvature``)}.
+    Why: a region's least squares average its texels' distances as if independent, and a lag the whole region
+    shares (a metal short of the bound it leans against) does not average away (``REGION_DISTANCE``)."""
+    from .regions import shares_of
+
+    shapes = {fp.key: np.shape(answers[fp.key]) for fp in problem.fitted}
+    fitted = {fp.key: fp for fp in problem.fitted}
+    shares = {key: shares_of(labels, curve.shape[0], shapes[key][:2]) for key, (labels, curve) in picks.items()}
+    sums = {key: np.zeros((GRADIENT_ESTIMATES, *curve.shape)) for key, (_, curve) in picks.items()}
+    leaves = _leaves(problem, answers)
+    for v, sensor in enumerate(problem.sensors):
+        for e in range(GRADIENT_ESTIMATES):
+            _, found = residual_gradient(problem, leaves, shapes, sensor, problem.target_tensors[v], 4 * spp,
+                                         seed + 50_000 + 31 * v + 2 * e)
+            for key, F in shares.items():
+                sums[key][e] += F.T @ found[key].reshape(-1, shapes[key][-1])
+    problem.put_physical(answers)
+    out = {}
+    for key, (labels, curve) in picks.items():
+        fp, F = fitted[key], shares[key]
+        channels = shapes[key][-1]
+        covered = np.maximum(F.sum(axis=0), 1e-12)[:, None]
+        values = (F.T @ np.asarray(answers[key], np.float64).reshape(-1, channels)) / covered
+        optima = np.clip(values - sums[key] / np.maximum(curve, 1e-30), fp.mapping.lo, fp.mapping.hi)
+        offsets = optima - values
+        pairs = [offsets[a] * offsets[b] for a in range(len(offsets)) for b in range(a + 1, len(offsets))]
+        per_region = np.maximum(np.mean(pairs, axis=0), 0.0)
+        out[key] = (F @ per_region).reshape(shapes[key])
+    return out
+
+
+def _region_shares(problem, shapes: dict, partitions: dict | None) -> dict:
+    """(key, partition name) -> (texels, R) each texel's share of each region (``fitting.regions.shares_of``), for
+    every map with partitions offered."""
+    from .regions import shares_of
+
+    found = {}
+    for fp in problem.fitted:
+        if fp.kind != "map":
+            continue
+        for partition in (partitions or {}).get(fp.key, []):
+            found[(fp.key, partition.name)] = shares_of(partition.labels, partition.count, shapes[fp.key])
+    return found
 
 
 def distance_terms(step2, wander, shape) -> dict:

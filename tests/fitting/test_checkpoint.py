@@ -335,3 +335,24 @@ def test_a_ctrl_c_that_drjit_wraps_while_the_kernels_compile_is_an_interruption(
     monkeypatch.setattr(FitRun, "warm_up", _refuse_to_compile("drjit.while_loop(): KeyboardInterrupt"))
     with pytest.raises(KeyboardInterrupt):
         fit(map_config(), tmp_path / "out")
+
+
+def test_open_fit_reads_a_finished_fit_as_its_checkpoint_left_it_and_writes_nothing(tmp_path):
+    """``open_fit``: the fit's step, targets and optimiser answers back from its folder, no step made, no file
+    touched; a folder without a checkpoint, or one of another config, is named in one ``FitError``."""
+    from fitting import open_fit
+
+    out = tmp_path / "out"
+    stopped = fit(map_config(), out, stop_after=4)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    run = open_fit(map_config(), out)
+    assert run.state.step == 4 and not run.done()
+    assert run.problem.digest == read_checkpoint(out / "checkpoint")[0]["targets"]
+    fp = run.problem.fitted[0]
+    np.testing.assert_allclose(run.answers()[fp.key], stopped.maps["roughness"], atol=1e-6)
+    after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    assert after == before, "opening a fit writes nothing"
+    with pytest.raises(FitError, match="nothing to resume"):
+        open_fit(map_config(), tmp_path / "empty")
+    with pytest.raises(FitError, match="config changed"):
+        open_fit(map_config(lr=0.5), out)

@@ -438,3 +438,64 @@ def test_a_candidates_terms_add_up_to_its_variance_and_widening_reads_as_ambigui
 
     split = distance_terms(np.array([0.1, 0.3]), np.array([0.2, 0.2]), (2,))
     assert split["distance"].tolist() == [0.0, 0.3] and split["wander"].tolist() == [0.2, 0.0]
+
+
+def test_a_regions_distance_from_the_optimum_covers_a_lag_it_shares_and_vanishes_at_the_truth():
+    """Two stripes of roughness (0.25 | 0.6) answered by their two constants: at the truth both regions' distances
+    from the views' optimum (``region_distances``: each region's own Gauss-Newton step at the answer, over the
+    curvature of moving its texels together) are small; with the left constant 0.1 too rough it reads about that
+    there, and far less on the right (which shares only the border's pixels with it)."""
+    from fitting.problem import Problem
+    from fitting.regions import Partition
+    from fitting.uncertainty import region_distances, texel_uncertainty
+
+    problem = Problem.build(make_config(sphere_scene(stripes(8)), ["roughness"], res=32, views=4, spp=8,
+                                        start_resolution=8, max_resolution=8))
+    fp = problem.fitted[0]
+    labels = np.zeros((8, 8), np.int64)
+    labels[:, 4:] = 1
+    truth = stripes(8)[..., None].astype(np.float64)
+    found = texel_uncertainty(problem, {fp.key: truth}, probes=4, spp=8, seed=1,
+                              partitions={fp.key: [Partition("halves", labels)]})
+    curvature = found.region_curvature[fp.key]["halves (2)"]
+    assert curvature.shape == (2, 1) and np.all(curvature > 0)
+    distance = {}
+    for offset in (0.0, 0.1):
+        answer = truth.copy()
+        answer[:, :4] += offset
+        variance = region_distances(problem, {fp.key: answer}, {fp.key: (labels, curvature)}, spp=8, seed=1)[fp.key]
+        assert variance.shape == answer.shape
+        distance[offset] = np.sqrt([variance[0, 0, 0], variance[0, -1, 0]])
+    # Measured (seeds fixed): at the truth 0.003 / 0.000; lagging by 0.1 on the left, 0.119 / 0.053 (a step is a
+    # local estimate: 0.1 too smooth instead reads 0.053 on the left).
+    assert np.all(distance[0.0] < 0.03), distance[0.0]
+    left, right = distance[0.1]
+    assert 0.07 < left < 0.17 and right < 0.6 * left, distance[0.1]
+
+
+def test_a_regions_curvature_keeps_its_neighbours_products_and_never_falls_below_its_texels_own():
+    """``_neighbour_products`` sums the probe products of texel pairs within reach of one pixel: for probes that
+    are exact derivatives of a blur (each pixel averaging a 2 x 2 block), it is the blur's ``1ᵀ H 1`` per region,
+    four times its texels' own on a region's interior. ``_region_curvature`` keeps it, floored at the diagonal."""
+    from fitting.uncertainty import _neighbour_products, _region_curvature
+
+    rng = np.random.default_rng(0)
+    n, samples = 12, 4000
+    labels = np.zeros((n, n), np.int64)
+    labels[:, n // 2:] = 1
+    shares = np.eye(2)[labels.ravel()]
+    estimate, diagonal = np.zeros((2, 1)), np.zeros((2, 1))
+    for _ in range(samples):
+        z = rng.choice([-1.0, 1.0], size=(n - 1, n - 1))  # one probe value per pixel of the 2 x 2 blur
+        g = np.zeros((n, n))
+        for dy in (0, 1):
+            for dx in (0, 1):
+                g[dy:dy + n - 1, dx:dx + n - 1] += 0.25 * z
+        estimate += _neighbour_products(shares, g[..., None], g[..., None]) / samples
+        diagonal += (shares.T @ (g * g).reshape(-1, 1)) / samples
+    # Exact: each region of 12 x 6 texels moved together moves the pixels wholly inside it by one and those over
+    # the border by a half: 11 x 5 pixels + 11 halves = 55 + 11 / 4.
+    np.testing.assert_allclose(estimate, [[57.75], [57.75]], rtol=0.05)
+    assert np.all(estimate > 3.0 * diagonal)
+    np.testing.assert_allclose(_region_curvature(np.array([[1745.0], [-2.2]]), np.array([[527.0], [9.6]])),
+                               [[1745.0], [9.6]])
