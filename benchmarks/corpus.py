@@ -501,7 +501,16 @@ def merge(paths: list[Path], unaffected: tuple = ()) -> dict:
             "full_budget": runs[0].get("full_budget", corpus_cases.SECONDS), "targets": TARGETS,
             "skipped": sorted({n for data in runs for n in data.get("skipped", [])} - set(cases)), "cases": ordered,
             **method_record,
-            **({"commit": commits} if (commits := sorted({d["commit"] for _, d in runs_of if d.get("commit")})) else {})}
+            **({"commit": commits} if (commits := _commits(runs_of)) else {})}
+
+
+def _commits(runs_of: list) -> list:
+    """The commits the runs were made at, sorted, each once: a run's one, a merged record's list of them."""
+    found = set()
+    for _, data in runs_of:
+        commit = data.get("commit")
+        found.update(commit if isinstance(commit, list) else [commit] if commit else [])
+    return sorted(found)
 
 
 def _merged_method(runs_of: list, source_of: dict, unaffected: tuple) -> dict:

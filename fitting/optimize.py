@@ -245,7 +245,8 @@ class FitRun:
         t0 = time.perf_counter()
         estimates = self.released_estimates()
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
-        # The regions each map's simpler models are built on: their own steps are measured with the texels'.
+        # The regions each map's simpler models are built on: the curvature of each moved as one is measured with
+        # the texels' (for a region model's distance from the optimum, ``_with_region_distance``).
         offered = {fp.key: partitions(self.problem, fp, estimates) for fp in self.problem.fitted
                    if fp.kind == "map" and not fp.offset_invariant}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
@@ -579,6 +580,8 @@ def open_fit(config: FitConfig, out_dir) -> FitRun:
 
 
 def _restored(config: FitConfig, folder: OutputFolder, grad_hook=None) -> FitRun:
+    """The ``FitRun`` of ``folder``'s checkpoint, checked against ``config`` and the targets it saved (a resume's
+    start, and ``open_fit``'s)."""
     meta, arrays = _Writer(folder, fingerprint(config)).read_checkpoint(config)
     run = FitRun(Problem.build(config, cached_targets=folder.read_targets(*meta["target_counts"])), grad_hook)
     if meta["targets"] != run.problem.digest:

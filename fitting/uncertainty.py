@@ -79,6 +79,11 @@ probe products is noisy), and a texel's variance is that tile's marginal under t
 ``1 / (h + p)`` at ``rho = 0`` and three quarters of the prior's where ``h (1 - rho)`` is small against ``p``
 (``rho`` is capped at 0.999: at most 750 times a texel's own variance). Left out: tiles beyond 2 x 2
 (a texel far below the views' resolution is then still understated by the 2 x 2 marginal's bound).
+
+A map answered by constants per region (``fitting.regions``) is as uncertain as each region's own distance from the
+optimum, which the regions' least squares over the texels' sigmas average away as if each texel's were its own: it
+is measured at the answer (``region_distances``), the gradient summed over the region over the curvature of moving
+it together, which the same probes give (``_neighbour_products``, ``_region_curvature``).
 """
 from __future__ import annotations
 
@@ -122,7 +127,7 @@ RELATIVE_TRADES = True
 #: Gauss-Newton step at the answer (``region_distances``): the regions' least squares average their texels' distances
 #: as if independent, and a lag the region shares does not average away (measured: the metal of WaterBottle fitted
 #: with its base colour, 0.97 where the truth is 0.99, its sigma 0.006, 8 % of its texels within 2 sigma;
-#: docs/fitting.md, "A region's own distance"). False: the regions' sigma without it, as before.
+#: docs/fitting.md, "A region's own distance from the optimum"). False: the regions' sigma without it, as before.
 REGION_DISTANCE = True
 #: Texels apart (each way) whose probe products count towards a region's curvature (``_neighbour_products``): a
 #: pixel's samples blend texels within its footprint, wider than one texel where the texels are smaller than it.

@@ -239,6 +239,10 @@ def test_a_run_records_the_settings_it_fitted_with_and_a_merge_compares_them(tmp
     b = run("b.json", runner.method_settings(None), "def")
     merged = runner.merge([a, b])
     assert merged["method"] == runner.method_settings(None) and merged["commit"] == ["abc", "def"]
+    # A merged record merges again (its commits are a list), e.g. to take the tutorial loop's figures from another.
+    again = tmp_path / "merged.json"
+    again.write_text(json.dumps(merged))
+    assert runner.merge([again, run("d.json", runner.method_settings(None), "abc")])["commit"] == ["abc", "def"]
     # Neither run named an option, but a default differs between them: a different method.
     changed = run("c.json", dict(runner.method_settings(None), islands=not FitSettings().islands), "ghi")
     with pytest.raises(runner.UsageError, match=r"different settings \(.*a\.json against .*c\.json: islands = "):
