@@ -280,8 +280,9 @@ class FitRun:
         the views' optimum at the answer (``uncertainty.region_distances``), capped at the prior's spread."""
         picks = {}
         for fp in self.problem.fitted:
-            name = selection.get(fp.name, {}).get("regions")
-            if selection.get(fp.name, {}).get("model") != "regions" or name not in curvature.get(fp.key, {}):
+            entry = selection.get(fp.name, {})
+            name = entry.get("regions")
+            if entry.get("model") != "regions" or name not in curvature.get(fp.key, {}):
                 continue
             partition = next(p for p in offered[fp.key] if p.name == name)
             picks[fp.key] = (partition.labels, curvature[fp.key][name])

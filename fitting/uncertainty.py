@@ -723,10 +723,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # stopped by its budget is not at the optimum; measured, without this term a constant fit's sigma
         # was 7x smaller than its error). Capped at the prior's spread. ``DISTANCE_POOL``: over the curvature
         # pooled with the texel's neighbours' (``pooled_curvature``).
-        pairs = [gradient[a][fp.key] * gradient[b][fp.key]
-                 for a in range(GRADIENT_ESTIMATES) for b in range(a + 1, GRADIENT_ESTIMATES)]
         under_step = pooled_curvature(jtj, DISTANCE_POOL) if fp.kind == "map" else jtj
-        step2 = np.maximum(np.mean(pairs, axis=0), 0.0) / np.maximum(under_step, 1e-30) ** 2
+        step2 = square_of_independent([g[fp.key] for g in gradient]) / np.maximum(under_step, 1e-30) ** 2
         wander = 0.0
         if spread and spread.get(fp.key) is not None:
             wander = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).reshape(shapes[fp.key])) ** 2
@@ -736,7 +734,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         factor_c = 1.0
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
             factor_c = heteroscedastic_factor(weighted_c[fp.key], jtj_c, noise)
-        step2_c = np.maximum(gradient_c[fp.key][0] * gradient_c[fp.key][1], 0.0) / np.maximum(jtj_c, 1e-30) ** 2
+        step2_c = square_of_independent(gradient_c[fp.key]) / np.maximum(jtj_c, 1e-30) ** 2
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
             wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
@@ -815,17 +813,22 @@ def region_distances(problem, answers: dict, picks: dict, spp: int, seed: int = 
                 sums[key][e] += F.T @ found[key].reshape(-1, shapes[key][-1])
     problem.put_physical(answers)
     out = {}
-    for key, (labels, curve) in picks.items():
+    for key, (_, curve) in picks.items():
         fp, F = fitted[key], shares[key]
         channels = shapes[key][-1]
         covered = np.maximum(F.sum(axis=0), 1e-12)[:, None]
         values = (F.T @ np.asarray(answers[key], np.float64).reshape(-1, channels)) / covered
         optima = np.clip(values - sums[key] / np.maximum(curve, 1e-30), fp.mapping.lo, fp.mapping.hi)
-        offsets = optima - values
-        pairs = [offsets[a] * offsets[b] for a in range(len(offsets)) for b in range(a + 1, len(offsets))]
-        per_region = np.maximum(np.mean(pairs, axis=0), 0.0)
-        out[key] = (F @ per_region).reshape(shapes[key])
+        out[key] = (F @ square_of_independent(optima - values)).reshape(shapes[key])
     return out
+
+
+def square_of_independent(estimates) -> np.ndarray:
+    """The square of a quantity from independent estimates of it (a sequence, or an array whose first axis runs over
+    them): the mean of their pairwise products, whose expectation holds no share of the estimates' own noise (one
+    estimate's square would read that noise as signal), floored at zero."""
+    pairs = [estimates[a] * estimates[b] for a in range(len(estimates)) for b in range(a + 1, len(estimates))]
+    return np.maximum(np.mean(pairs, axis=0), 0.0)
 
 
 def _region_shares(problem, shapes: dict, partitions: dict | None) -> dict:

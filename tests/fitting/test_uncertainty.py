@@ -499,3 +499,17 @@ def test_a_regions_curvature_keeps_its_neighbours_products_and_never_falls_below
     assert np.all(estimate > 3.0 * diagonal)
     np.testing.assert_allclose(_region_curvature(np.array([[1745.0], [-2.2]]), np.array([[527.0], [9.6]])),
                                [[1745.0], [9.6]])
+
+
+def test_the_square_of_independent_estimates_does_not_read_their_noise_as_signal():
+    """``square_of_independent``: of three estimates of 0 with noise 0.05, one estimate's square reads 0.05² on
+    average; the mean of their pairwise products, floored at zero, a fifth of that (measured 0.19); of estimates of
+    0.03 with a tenth of that noise, 0.03² within 5 %."""
+    from fitting.uncertainty import square_of_independent
+
+    rng = np.random.default_rng(2)
+    noise = rng.normal(0.0, 0.05, (3, 5000))
+    assert float(np.mean(square_of_independent(noise))) < 0.25 * float(np.mean(noise[0] ** 2))
+    signal = 0.03 + rng.normal(0.0, 0.003, (3, 5000))
+    assert abs(float(np.mean(square_of_independent(signal))) / 0.03 ** 2 - 1.0) < 0.05
+    assert square_of_independent(np.array([[0.1], [-0.2]])).tolist() == [0.0]
