@@ -252,5 +252,13 @@ def material_of(key: str) -> str:
     return key.rsplit(".", 2)[0]
 
 
-__all__ = ["material_of", "declaration_of", "fittable_keys", "resolve", "FittedParam", "build_params",
+def surface_of(key: str, keys) -> str:
+    """The material of parameter ``key`` as a surface: the outermost of the materials of ``key`` and ``keys`` that
+    holds it (a BSDF nested in another, such as the one a bump map wraps, shades its wrapper's surface)."""
+    path = material_of(key)
+    holders = {material_of(k) for k in keys} | {path}
+    return min((p for p in holders if path == p or path.startswith(p + ".")), key=len)
+
+
+__all__ = ["material_of", "surface_of", "declaration_of", "fittable_keys", "resolve", "FittedParam", "build_params",
            "check_start_values", "file_name"]

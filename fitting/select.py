@@ -28,7 +28,9 @@ within ``TOLD_APART`` standard errors of the chosen one are ones the views do no
 their answers are from the chosen one goes into its sigma (``widen_for_ambiguity``), and the report names them. A
 parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
 its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
-standard errors and ``OVERRULE_MARGIN`` of the loss. The report gives, per parameter, the model chosen, the regions it uses, and
+standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height) fitted beside other maps of its surface
+(``relief_partners``): an albedo under it can absorb its shading, which no sigma of the analysis sees. The report gives,
+per parameter, the model chosen, the regions it uses, and
 every candidate's loss. Last, where a material's metallic and base colour are both fitted, each region's other
 explanation (a metal for a dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
 """
@@ -40,6 +42,7 @@ import numpy as np
 
 from .coarse import coarser_map, coarser_shapes
 from .flips import try_flips
+from .params import surface_of
 from .refine import refit
 from .regions import fit_regions, partitions, region_sigmas, region_values, shared_map
 from .resample import resize
@@ -52,6 +55,9 @@ TILE = 8
 NO_EVIDENCE = 0.7
 #: The views overrule ``NO_EVIDENCE`` when the start's loss is above the fit's by this share and two standard errors.
 OVERRULE_MARGIN = 0.05
+#: Whether a relief fitted beside other maps of its surface is judged as one without evidence (``relief_partners``;
+#: read at each selection, so that a reanalysis can turn it off).
+RELIEF_PARTNERS = True
 #: Candidates whose loss is within this many standard errors of the chosen one's are *not told apart* by the views:
 #: their answers' differences from the chosen answer go into its sigma (see ``widen_for_ambiguity``).
 TOLD_APART = 1.0
@@ -61,6 +67,25 @@ def information_weighted_constant(answer: np.ndarray, sigma: np.ndarray, channel
     a = np.asarray(answer, np.float64).reshape(-1, channels)
     w = 1.0 / np.maximum(np.asarray(sigma, np.float64).reshape(-1, channels), 1e-9) ** 2
     return (w * a).sum(axis=0) / w.sum(axis=0)
+
+
+def relief_partners(problem, fp) -> list:
+    """The other fitted maps of a relief's surface (``fitting.params.surface_of``: a bump map's wrapped BSDF is of its
+    surface), for a parameter seen only through its differences (a height); [] for any other.
+
+    Why a relief beside them has no evidence of its own: under lights that do not move, a diffuse albedo scaled by the
+    inverse of a relief's shading renders as the relief does, texel by texel and channel by channel, so the two fitted
+    together can settle on any relief. The analysis cannot see it: its coupling blocks move a cell's texels together,
+    and a cell's heights moved together change no shading; on the course's bump plane under red, green and blue lights,
+    even grouped as one material, the blocks inflate the height's variance by 1.001 (docs/fitting.md, "A relief beside
+    the maps under it"). Measured there too: with the reflectance fitted beside it, a 33 x 64 height map rendered
+    better than the flat start by 1.6-1.8 % of the loss (18-21 standard errors, two fits) and ended 0.296 off against
+    the start's 0.233."""
+    if not fp.offset_invariant or fp.kind != "map":
+        return []
+    keys = [q.key for q in problem.fitted]
+    surface = surface_of(fp.key, keys)
+    return [q for q in problem.fitted if q is not fp and q.kind == "map" and surface_of(q.key, keys) == surface]
 
 
 def start_like(problem, fp, shape) -> np.ndarray:
@@ -232,13 +257,16 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     of a metallic-roughness material has its other explanation judged (``fitting.flips``). ``offered`` {key:
     [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``)."""
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
-    no_evidence = {}
+    no_evidence, traded = {}, {}
     for fp in problem.fitted:
         # A parameter seen only through its differences (a height) has an invisible constant direction by
         # definition: it says nothing about the evidence for its relief.
         if constant_sigma is not None and fp.key in constant_sigma and not fp.offset_invariant:
             prior = (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0)
             no_evidence[fp.key] = bool(np.min(constant_sigma[fp.key]) >= NO_EVIDENCE * prior)
+        partners = relief_partners(problem, fp) if RELIEF_PARTNERS else []
+        if partners:  # its shading may be any of theirs: the renders must prefer it decisively
+            no_evidence[fp.key], traded[fp.key] = True, [q.name for q in partners]
     options = {fp.key: candidates_for(problem, fp, answers[fp.key], sigma[fp.key], answers, value_sigma,
                                       whole_variance, (terms or {}).get(fp.key), (constant_terms or {}).get(fp.key),
                                       (offered or {}).get(fp.key))
@@ -347,7 +375,14 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             entry["map_level"] = list(pick.resolution)
         if fp.key in refitted:
             entry["refitted"] = True
-        if no_evidence.get(fp.key):
+        if fp.key in traded:
+            entry["traded_with"] = traded[fp.key]
+            absorbed = "the " + " and ".join(traded[fp.key]) + " fitted beside it can take up its shading"
+            entry["note"] = (f"{absorbed}, and the views do not prefer its relief to the flat start decisively: kept "
+                             "at its start" if no_evidence.get(fp.key) else
+                             f"{absorbed}, but the views prefer its relief to the flat start by more than two "
+                             "standard errors and the margin: kept")
+        elif no_evidence.get(fp.key):
             entry["note"] = "the views carry less information about it than its range does: kept at its start"
         elif fp.key in overruled:
             entry["note"] = ("its curvature says the views barely constrain it, but they prefer the fitted value "
@@ -447,4 +482,5 @@ def fill_unseen(fp, pick: Candidate, options: list):
 
 
 __all__ = ["select_models", "widen_for_ambiguity", "with_ambiguity", "Comparison", "TOLD_APART",
-           "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "Candidate", "candidates_for", "ORDER"]
+           "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners",
+           "Candidate", "candidates_for", "ORDER"]

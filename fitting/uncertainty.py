@@ -944,6 +944,10 @@ def warning_for(fp, figures: dict) -> str | None:
         return (f"{fp.name}: in {regions} region{'s' if regions != 1 else ''} ({100 * flips['ambiguous_share']:.0f} % "
                 f"of the map) a metal and a dielectric of another base colour render alike{kept}; the sigma covers "
                 f"both: {TELL_APART}")
+    traded = figures.get("traded_with")
+    if traded and figures.get("model") == "held":
+        return (f"{fp.name}: the {' and '.join(traded)} fitted beside it can take up any relief's shading, and the "
+                f"views do not prefer a relief decisively: kept at its start; {TELL_APART}")
     fraction = figures.get("identifiable_fraction")
     if fraction is not None and fraction < 0.5:
         causes = figures.get("unidentifiable_by") or {}

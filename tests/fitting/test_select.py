@@ -1,0 +1,81 @@
+"""A relief beside the maps under it (fitting/select.py: ``relief_partners``; fitting/params.py: ``surface_of``)."""
+import numpy as np
+import pytest
+
+import materials  # noqa: F401
+
+from fitting import config_from_dict, select
+from fitting.params import surface_of
+from fitting.problem import Problem
+from fitting.resample import resize
+from fitting.uncertainty import TELL_APART, warning_for
+
+
+def test_a_nested_bsdf_is_of_its_wrappers_surface():
+    keys = ["plane.bsdf.height.data", "plane.bsdf.bsdf.reflectance.data", "plane_2.bsdf.roughness.data"]
+    assert surface_of(keys[1], keys) == "plane.bsdf"
+    assert surface_of(keys[0], keys) == "plane.bsdf"
+    assert surface_of(keys[2], keys) == "plane_2.bsdf", "a name that starts like another is not nested in it"
+    assert surface_of(keys[1], keys[1:]) == "plane.bsdf.bsdf", "no wrapper fitted: its own material"
+
+
+def _bump_plane(params):
+    """The bump preset's plane under its red, green and blue lights, with a smooth relief (two sine periods), as
+    the fit's problem; and its answers: the truth, the relief's amplitude to be scaled."""
+    y, x = np.mgrid[0:32, 0:32] / 32.0
+    relief = (0.5 + 0.25 * np.sin(4 * np.pi * x) * np.cos(4 * np.pi * y)).astype(np.float32)
+    problem = Problem.build(config_from_dict({
+        "scene": {"preset": "bump", "options": {"lighting": "photometric", "height": relief}, "max_depth": 2},
+        "target": {"views": 4, "resolution": 64, "spp": 32, "held_out": 1, "placement": "upper", "up": [0, 0, 1],
+                   "elevation": [55, 85], "distance": 1.6},
+        "fit": {"params": params, "progress": False, "seed": 3, "start_resolution": 16, "max_resolution": 32}}))
+    truths = {}
+    for fp in problem.fitted:
+        shape = fp.shape_at(len(fp.levels) - 1)
+        truths[fp.key] = resize(np.asarray(fp.truth, np.float64), shape[:2]).reshape(shape)
+    return problem, truths
+
+
+def _height_report(problem, truths, amplitude: float) -> dict:
+    answers = dict(truths)
+    height = next(fp for fp in problem.fitted if fp.name == "height")
+    relief = truths[height.key]
+    answers[height.key] = relief.mean() + amplitude * (relief - relief.mean())
+    sigma = {key: np.full(value.shape, 0.05) for key, value in answers.items()}
+    _, report, _, _ = select.select_models(problem, answers, sigma, 16)
+    return report["height"]
+
+
+@pytest.fixture(scope="module")
+def joint():
+    return _bump_plane(["height", "reflectance"])
+
+
+def test_a_relief_the_renders_prefer_only_a_little_is_kept_at_the_start_beside_a_fitted_albedo(joint, monkeypatch):
+    """A tenth of the truth's relief renders better than the flat plane by about 2 % of the loss: with the
+    reflectance fitted too, an albedo could take up that shading, so the height stays flat and says why; the same
+    relief with the reflectance known, or with the rule turned off, is a map."""
+    problem, truths = joint
+    weak = _height_report(problem, truths, 0.1)
+    assert weak["evidence"]["held"] > min(v for k, v in weak["evidence"].items() if k != "held"), \
+        "the renders do prefer the relief"
+    assert weak["model"] == "held" and weak["traded_with"] == ["reflectance"], weak
+    assert "kept at its start" in weak["note"]
+    height = next(fp for fp in problem.fitted if fp.name == "height")
+    assert warning_for(height, weak).endswith(TELL_APART)
+
+    alone = _height_report(*_bump_plane(["height"]), 0.1)
+    assert alone["model"] == "map" and "traded_with" not in alone, alone
+    monkeypatch.setattr(select, "RELIEF_PARTNERS", False)
+    assert _height_report(problem, truths, 0.1)["model"] == "map"
+
+
+def test_a_relief_the_renders_prefer_decisively_stays_a_map_beside_a_fitted_albedo(joint):
+    problem, truths = joint
+    full = _height_report(problem, truths, 1.0)
+    best = min(v for k, v in full["evidence"].items() if k != "held")
+    assert full["evidence"]["held"] - best > select.OVERRULE_MARGIN * best, full
+    assert full["model"] == "map" and full["traded_with"] == ["reflectance"], full
+    assert "prefer its relief to the flat start" in full["note"]
+    warning = warning_for(next(fp for fp in problem.fitted if fp.name == "height"), full)
+    assert warning is None or "kept at its start" not in warning
