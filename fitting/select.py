@@ -287,6 +287,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     standard_errors = {fp.name: {} for fp in problem.fitted}
     overruled = set()
     for fp in problem.fitted:
+        # Its incumbent's loss as the choice stands when its turn comes: the parameters judged before it may have
+        # changed (a height held at its start leaves the reflectance map's loss another than at the outset).
+        evidence[fp.name][chosen[fp.key].label] = best_loss
         for candidate in options[fp.key][1:]:
             trial = dict(chosen, **{fp.key: candidate})
             squared = judge.residuals(current(trial))

@@ -43,7 +43,7 @@ def _height_report(problem, truths, amplitude: float) -> dict:
     answers[height.key] = relief.mean() + amplitude * (relief - relief.mean())
     sigma = {key: np.full(value.shape, 0.05) for key, value in answers.items()}
     _, report, _, _ = select.select_models(problem, answers, sigma, 16)
-    return report["height"]
+    return report["height"], report["reflectance"] if "reflectance" in report else None
 
 
 @pytest.fixture(scope="module")
@@ -56,23 +56,26 @@ def test_a_relief_the_renders_prefer_only_a_little_is_kept_at_the_start_beside_a
     reflectance fitted too, an albedo could take up that shading, so the height stays flat and says why; the same
     relief with the reflectance known, or with the rule turned off, is a map."""
     problem, truths = joint
-    weak = _height_report(problem, truths, 0.1)
+    weak, reflectance = _height_report(problem, truths, 0.1)
     assert weak["evidence"]["held"] > min(v for k, v in weak["evidence"].items() if k != "held"), \
         "the renders do prefer the relief"
     assert weak["model"] == "held" and weak["traded_with"] == ["reflectance"], weak
     assert "kept at its start" in weak["note"]
     height = next(fp for fp in problem.fitted if fp.name == "height")
     assert warning_for(height, weak).endswith(TELL_APART)
+    # The reflectance's candidates were judged with the height held: its incumbent's loss is that configuration's.
+    assert reflectance["evidence"]["map"] == pytest.approx(weak["evidence"]["held"], rel=1e-9)
+    assert reflectance["evidence"]["map"] != pytest.approx(weak["evidence"]["map"], rel=1e-6)
 
-    alone = _height_report(*_bump_plane(["height"]), 0.1)
+    alone, _ = _height_report(*_bump_plane(["height"]), 0.1)
     assert alone["model"] == "map" and "traded_with" not in alone, alone
     monkeypatch.setattr(select, "RELIEF_PARTNERS", False)
-    assert _height_report(problem, truths, 0.1)["model"] == "map"
+    assert _height_report(problem, truths, 0.1)[0]["model"] == "map"
 
 
 def test_a_relief_the_renders_prefer_decisively_stays_a_map_beside_a_fitted_albedo(joint):
     problem, truths = joint
-    full = _height_report(problem, truths, 1.0)
+    full, _ = _height_report(problem, truths, 1.0)
     best = min(v for k, v in full["evidence"].items() if k != "held")
     assert full["evidence"]["held"] - best > select.OVERRULE_MARGIN * best, full
     assert full["model"] == "map" and full["traded_with"] == ["reflectance"], full
