@@ -149,9 +149,9 @@ class FitRun:
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
         self.noise_factor = {}  # key -> its pixels' noise against the mean pixel's, by information (uncertainty.py)
-        # key -> [per channel] the factors on its variance as one value: its material's others moved as wholes, and
-        # those and their maps scaled (uncertainty.py)
-        self.whole_coupling, self.relative_coupling = {}, {}
+        # key -> [per channel] the factors on its variance as one value: its material's others moved as wholes, those
+        # and their maps scaled, and (a constant) each texel of those maps (uncertainty.py)
+        self.whole_coupling, self.relative_coupling, self.texel_coupling = {}, {}, {}
         self.sigma_terms = {}  # key -> {term: variance}: what the chosen answer's sigma is made of (select.py)
         self.analysis_error = None
         self.analysis_notes = []
@@ -270,6 +270,8 @@ class FitRun:
                                for key, value in (found.whole_inflation or {}).items()}
         self.relative_coupling = {key: [float(x) for x in np.ravel(value)]
                                   for key, value in (found.relative_inflation or {}).items()}
+        self.texel_coupling = {key: [float(x) for x in np.ravel(value)]
+                               for key, value in (found.texel_inflation or {}).items()}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or [])
@@ -495,6 +497,8 @@ class FitRun:
                     entry["whole_coupling_factor"] = self.whole_coupling[fp.key]
                 if fp.key in self.relative_coupling:
                     entry["relative_coupling_factor"] = self.relative_coupling[fp.key]
+                if fp.key in self.texel_coupling:
+                    entry["texel_coupling_factor"] = self.texel_coupling[fp.key]
                 if fp.name in self.release:
                     entry["release"] = dict(self.release[fp.name], at_step=state.released_at)
                 warning = warning_for(fp, entry)

@@ -67,6 +67,11 @@ larger of the two factors (``relative_inflation``). Only one value's sigma: a re
 Measured on TwoSidedPlane with its base colour unknown (docs/fitting.md, "A constant beside a map"): its metallic
 constant, 0.0107 off the truth with a sigma of 0.0035 (no texel within 2 sigma), gets the factor's cap, 25, from
 the base colour scaled (1.09 from the wholes alone), and a sigma of 0.0055 (every texel within 2 sigma).
+A constant is coupled, last, with each texel of its material's maps one at a time (``texel_coupling``: the
+maps' gradients of the constant's own tangent images give its cross-curvature with every texel, and the Schur
+complement with each texel's variance its marginal precision); its sigma takes the largest of the three factors.
+Measured on the course's metalness sphere with its diffuse fitted too (docs/fitting.md, "A constant beside each
+texel of a map"): the diffuse's red, 0.063 off with a sigma of 0.007, gets the cap and a sigma of 0.033.
 
 Between neighbouring texels of one map the curvature is not diagonal either: a pixel's lookup blends four
 texels, and where a texel is smaller than what the views resolve, the views pin the mean of a neighbourhood
@@ -123,6 +128,9 @@ COUPLING_POOL = 1
 #: One value of a parameter is also coupled with its material's maps scaled, each texel by its own value, from exact
 #: tangents (``WholeTrades``); False: only with the others moved as wholes (the probes' block).
 RELATIVE_TRADES = True
+#: A constant is also coupled with each texel of its material's maps, one at a time (``texel_coupling``); False: only
+#: with the maps moved as wholes and scaled.
+TEXEL_TRADES = True
 #: A map answered by constants per region (``fitting.regions``) is also as uncertain as each region's own
 #: Gauss-Newton step at the answer (``region_distances``): the regions' least squares average their texels' distances
 #: as if independent, and a lag the region shares does not average away (measured: the metal of WaterBottle fitted
@@ -195,6 +203,9 @@ class Uncertainty:
     #: key -> {partition name: (R, C)}: the curvature of moving each region's texels together (``_region_curvature``),
     #: for the distance of a region model's constants from the optimum (``region_distances``)
     region_curvature: dict = None
+    #: key -> (C,): a constant's factor from its trades with each texel of its material's maps (``texel_coupling``);
+    #: ``constant_sigma`` takes the largest of it, ``whole_inflation`` and ``relative_inflation``
+    texel_inflation: dict = None
 
     def coupled_whole_variance(self) -> dict:
         """key -> (C,): the information's variance of each parameter moved as a whole, times its coupling factor
@@ -555,6 +566,40 @@ def _whole_sums(gradient: np.ndarray, channels: int) -> np.ndarray:
     return np.asarray(gradient, np.float64).reshape(-1, channels).sum(axis=0)
 
 
+def constants_beside_maps(problem) -> dict:
+    """{constant key: [map keys]}: each fitted constant with the fitted maps of its material (``material_groups``)."""
+    found = {}
+    for group in material_groups(problem):
+        maps = [fp.key for fp in group if fp.kind == "map"]
+        for fp in group:
+            if fp.kind == "constant" and maps:
+                found[fp.key] = maps
+    return found
+
+
+def texel_coupling(own: float, prior: float, cross: list, posterior: dict) -> float:
+    """The factor (>= 1, at most ``JOINT_INFLATION``) on one value's variance from its trades with each texel of its
+    material's maps, one at a time: the Schur complement of the Gauss-Newton matrix with each texel's own variance,
+    ``(own + prior) / (own + prior - sum_i H_di² var_i)``.
+
+    ``own``: the value's curvature over the noise; ``cross`` [{map key: (H, W, C)}, ...]: independent estimates of
+    its cross-curvature with every texel, over the noise (the maps' gradients of the value's own tangent images:
+    ``J_mᵀ J_d``; their squares from the products of two, summed over the texels before the floor at zero: floored
+    texel by texel, as ``square_of_independent`` does, each texel's noise would add up over thousands of them);
+    ``posterior`` {map key: the texels' variance from the views' information}. The wholes and the maps scaled
+    (``WholeTrades``) move every texel together; a constant's trades with texels that each move their own way add up
+    apart from those (a diffuse constant beside a metalness map whose every texel's error its colour takes up a
+    little)."""
+    taken = 0.0
+    pairs = [(a, b) for a in range(len(cross)) for b in range(a + 1, len(cross))]
+    for key, variance in posterior.items():
+        weight = np.asarray(variance, np.float64)
+        taken += float(np.mean([np.sum(cross[a][key] * cross[b][key] * weight) for a, b in pairs]))
+    taken = max(taken, 0.0)
+    precision = own + prior
+    return float(np.clip(precision / max(precision - taken, precision / JOINT_INFLATION), 1.0, JOINT_INFLATION))
+
+
 def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
                       spread: dict | None = None, partitions: dict | None = None) -> Uncertainty:
     """Sigma of every fitted texel around ``answers`` {key: physical array}; see the module docstring.
@@ -609,6 +654,11 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     # of its texels and their neighbours, the curvature of that direction (``_neighbour_products``).
     region_shares = _region_shares(problem, shapes, partitions) if REGION_DISTANCE else {}
     region_curvature = {pair: np.zeros((F.shape[1], channels[pair[0]])) for pair, F in region_shares.items()}
+    # Each constant's cross-curvature with every texel of its material's maps: two independent estimates, summed over
+    # the views, of the maps' gradients of the constant's tangent images (``texel_coupling``).
+    beside = constants_beside_maps(problem) if TEXEL_TRADES else {}
+    cross = {(key, c): [{m: np.zeros(shapes[m]) for m in maps} for _ in range(2)]
+             for key, maps in beside.items() for c in range(channels[key])}
     refused = None
     for v, sensor in enumerate(problem.sensors):
         target = problem.target_tensors[v]
@@ -633,6 +683,12 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
                     scales = _relative_directions(problem, leaves, sensor, spp, v, grouped)
                     for trade in trades:
                         trade.add(values, scales)
+                for (key, c), estimates in cross.items():
+                    tangents = [mi.TensorXf(np.asarray(t, np.float32)) for t in values[key, c]]
+                    grads = probe_gradients(problem, leaves, shapes, sensor, tangents, spp, 90_000 + 37 * v + 5 * c)
+                    for half in range(2):
+                        for m in beside[key]:
+                            estimates[half][m] += grads[half][m]
             except ForwardModeRefused as error:
                 refused = str(error)
                 problem.put(leaves, _widths(problem, leaves))
@@ -703,7 +759,9 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
     if refused is None:
         for trade in trades:
             relative_inflation.update(trade.factors(noise))
-    for fp in problem.fitted:
+    texel_inflation = {}
+    # The maps first: a constant's trades with their texels read the texels' variances (``texel_coupling``).
+    for fp in sorted(problem.fitted, key=lambda f: f.kind == "constant"):
         span = fp.mapping.hi - fp.mapping.lo
         jtj = np.maximum(curvature[fp.key], 0.0)
         rho = 0.0
@@ -743,6 +801,14 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         # And against the others' maps scaled (``WholeTrades``), the larger of the two. Not in the floor of a map's
         # regions (``coupled_whole_variance``): a region's texels carry their cells' trades in their own sigma.
         coupled_c = np.maximum(whole_inflation.get(fp.key, 1.0), relative_inflation.get(fp.key, 1.0))
+        if fp.key in beside and refused is None:  # and with each texel of its material's maps (``texel_coupling``)
+            own_noise = noise * np.broadcast_to(np.asarray(factor_c, np.float64), (fp.channels,))
+            texel_inflation[fp.key] = np.array([
+                texel_coupling(jtj_c[c] / own_noise[c], 12.0 / span ** 2,
+                               [{m: value / own_noise[c] for m, value in half.items()} for half in cross[fp.key, c]],
+                               {m: terms[m]["information"] for m in beside[fp.key]})
+                for c in range(fp.channels)])
+            coupled_c = np.maximum(coupled_c, texel_inflation[fp.key])
         coupled_variance = coupled_c / (jtj_c / (noise * factor_c) + 12.0 / span ** 2)
         constant_terms[fp.key] = {"information": coupled_variance,
                                   **distance_terms(step2_c, wander_c, np.shape(coupled_variance))}
@@ -756,7 +822,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         diagonal = F.T @ np.maximum(curvature[key], 0.0).reshape(-1, channels[key])
         region_curves.setdefault(key, {})[name] = _region_curvature(region_curvature[(key, name)], diagonal)
     return Uncertainty(sigma, constant, information, inflation, noise, time.perf_counter() - t0, correlation,
-                       whole_inflation, notes, noise_factor, relative_inflation, terms, constant_terms, region_curves)
+                       whole_inflation, notes, noise_factor, relative_inflation, terms, constant_terms, region_curves,
+                       texel_inflation)
 
 
 def _neighbour_products(shares: np.ndarray, a: np.ndarray, b: np.ndarray,

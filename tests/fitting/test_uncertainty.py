@@ -283,9 +283,40 @@ def test_a_constant_that_trades_against_its_materials_map_is_widened_by_their_wh
     # The base colour scaled is a way to trade too (``WholeTrades``): the larger factor widens the metallic's sigma.
     relative = float(found.relative_inflation[metallic.key][0])
     assert relative >= 1.0 and set(found.relative_inflation) == {fp.key for fp in problem.fitted}
-    assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(max(factor, relative)) *
+    # And with each texel of the base colour, one at a time (``texel_coupling``): the largest of the three widens it.
+    texel = float(found.texel_inflation[metallic.key][0])
+    assert texel >= 1.0 and set(found.texel_inflation) == {metallic.key}, "only a constant beside a map"
+    assert found.constant_sigma[metallic.key][0] >= 0.99 * min(np.sqrt(max(factor, relative, texel)) *
                                                                found.constant_information[metallic.key][0],
                                                                1.0 / np.sqrt(12.0))
+
+
+def test_a_constants_trades_with_each_texel_give_the_exact_marginal_where_the_texels_see_pixels_of_their_own():
+    """A linear model: one value ``d`` seen by every pixel, and a map whose texels each see pixels of their own
+    (so the map's curvature is diagonal and the Schur complement with each texel's variance is exact). The factor of
+    ``texel_coupling`` is the exact marginal variance of ``d`` over its variance given the texels; cross-curvature
+    estimates of independent noise about zero leave it at 1 (their squares from products), and a trade the views
+    cannot break is capped."""
+    from fitting.uncertainty import JOINT_INFLATION, texel_coupling
+
+    rng = np.random.default_rng(4)
+    texels, per = 24, 6
+    a = rng.uniform(0.5, 1.5, texels * per)  # d's derivative in each pixel
+    b = rng.uniform(0.2, 1.0, texels * per)  # each pixel's texel's derivative
+    J = np.zeros((texels * per, 1 + texels))
+    J[:, 0] = a
+    for i in range(texels):
+        J[i * per:(i + 1) * per, 1 + i] = b[i * per:(i + 1) * per]
+    prior = np.full(1 + texels, 12.0)
+    H = J.T @ J
+    exact = np.linalg.inv(H + np.diag(prior))[0, 0] * (H[0, 0] + prior[0])
+    cross = H[0, 1:].reshape(4, 6, 1)
+    variance = (1.0 / (np.diag(H)[1:] + prior[1:])).reshape(4, 6, 1)
+    found = texel_coupling(H[0, 0], prior[0], [{"m": cross}, {"m": cross}], {"m": variance})
+    assert exact > 1.1 and found == pytest.approx(exact, rel=1e-9), (found, exact)
+    noise = [{"m": rng.normal(0.0, 1.0, (4, 6, 1))} for _ in range(2)]
+    assert texel_coupling(H[0, 0], prior[0], noise, {"m": variance}) < 1.05
+    assert texel_coupling(1.0, 0.0, [{"m": cross}, {"m": cross}], {"m": np.ones((4, 6, 1))}) == JOINT_INFLATION
 
 
 def test_a_constant_whose_darkening_the_base_colour_scaled_gives_back_is_widened_by_that_trade():
