@@ -370,9 +370,11 @@ def write_chart(results: Path, data: dict):
     chart(data["cases"], results / "corpus.png", note, title)
 
 
-#: Fit-table fields that are the case's (what it fits, from where, within which ranges) or the budget's, not the
-#: method's.
-NOT_METHOD = ("params", "init", "ranges", "seconds", "iterations", "progress")
+#: Fit-table fields that are the case's (what it fits, from where, within which ranges) or the budget's: a method's
+#: variant (``--fit``) may not set them.
+CASE_OR_BUDGET = ("params", "init", "ranges", "seconds", "iterations")
+#: Fit-table fields that are not the method's: those, and how the fit reports its progress.
+NOT_METHOD = CASE_OR_BUDGET + ("progress",)
 
 
 def fit_defaults() -> dict:
@@ -609,7 +611,7 @@ def method_options(items: list[str]) -> dict:
             raise UsageError(f"--fit {item!r}: expected NAME=VALUE, e.g. detail_release=0.25")
         if name not in known:
             raise UsageError(f"--fit {item!r}: the fit table has no option {name!r}")
-        if name in ("params", "seconds", "iterations"):
+        if name in CASE_OR_BUDGET:
             raise UsageError(f"--fit {item!r}: {name} is the case's or the budget's, not the method's")
         try:
             options[name] = tomllib.loads(f"value = {text.strip()}")["value"]

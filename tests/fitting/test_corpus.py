@@ -214,7 +214,8 @@ def test_a_method_variant_is_set_for_every_case_alike_and_a_bad_one_named():
         assert "detail_release" not in case["config"]["fit"]  # the case itself is left as it is
         config_from_dict(table)  # a config the fitter takes
     for bad, says in (("detal=1", "no option 'detal'"), ("detail_release", "NAME=VALUE"),
-                      ("params=['x']", "the case's or the budget's"), ("detail_release=[1", "not a TOML value")):
+                      ("params=['x']", "the case's or the budget's"), ("init={roughness = 0.5}", "the case's"),
+                      ("detail_release=[1", "not a TOML value")):
         with pytest.raises(bench.UsageError, match=says):
             bench.parse(["--fit", bad])
 
