@@ -41,12 +41,12 @@ def coarser_shapes(levels_shapes: list, fine_shape) -> list[tuple[int, int]]:
     return list(dict.fromkeys(reversed(coarser)))[:COARSER_LEVELS]
 
 
-def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_variance=None, with_terms=False):
-    """(answer, sigma), both on ``answer``'s grid (h, w, C): the map brought down to ``shape`` and back up (see
-    the module docstring). ``atlas``: the map's ``IslandAtlas`` or None; ``whole_variance`` (C,): the variance
-    of the parameter moved as a whole (``fitting.uncertainty``), the floor of each coarse texel's. With
-    ``with_terms``, also {term: variance} of what the sigma is made of (``fitting.uncertainty.SIGMA_TERMS``):
-    the coarse texels' least squares ("information") and the detail they cannot draw ("model_spread")."""
+def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_variance=None):
+    """(answer, sigma, terms), the first two on ``answer``'s grid (h, w, C): the map brought down to ``shape`` and back
+    up (see the module docstring). ``atlas``: the map's ``IslandAtlas`` or None; ``whole_variance`` (C,): the
+    variance of the parameter moved as a whole (``fitting.uncertainty``), the floor of each coarse texel's. ``terms``
+    {term: variance like the answer}: what the sigma is made of (``fitting.uncertainty.SIGMA_TERMS``), the coarse
+    texels' least squares ("information") and the detail they cannot draw ("model_spread")."""
     answer = np.asarray(answer, np.float64)
     fine_shape, channels = answer.shape[:2], answer.shape[-1]
     coarse_shape = (int(shape[0]), int(shape[1]))
@@ -89,8 +89,6 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
         detail = detail[nearest]
     total = np.minimum(variance + detail, prior_var)
     fine_sigma = np.sqrt(np.clip(up(total), 0.0, prior_var))
-    if not with_terms:
-        return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape)
     terms = {"information": np.clip(up(variance), 0.0, prior_var).reshape(answer.shape),
              "model_spread": np.clip(up(detail), 0.0, prior_var).reshape(answer.shape)}
     return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape), terms

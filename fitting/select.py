@@ -198,8 +198,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         whole = np.asarray(whole_variance[fp.key], np.float64).ravel()[: fp.channels]
     coarser = []
     for shape in coarser_shapes([fp.shape_at(level) for level in range(len(fp.levels))], answer.shape):
-        coarse, coarse_sigma, coarse_terms = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole,
-                                                         with_terms=True)
+        coarse, coarse_sigma, coarse_terms = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole)
         coarser.append(Candidate("map", coarse, coarse_sigma, shape[0] * shape[1] * fp.channels,
                                  f"{shape[0]}x{shape[1]}, coarser", resolution=shape, terms=coarse_terms))
     if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps

@@ -22,7 +22,7 @@ def test_the_nearest_coarser_ladder_levels_are_offered():
 
 def test_a_smooth_map_survives_a_coarser_level_with_its_confidence():
     answer, sigma = ramp(), np.full((FINE, FINE, 1), 0.01)
-    coarse, coarse_sigma = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
+    coarse, coarse_sigma, _ = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
     inner = (slice(1, -1), slice(1, -1))  # bilinear reconstruction is exact for a ramp away from the borders
     assert np.max(np.abs(coarse - answer)[inner]) < 1e-3
     # Four fine texels' information in each coarse texel, nothing the coarse map misses: about half the sigma.
@@ -32,7 +32,7 @@ def test_a_smooth_map_survives_a_coarser_level_with_its_confidence():
 def test_detail_the_coarse_level_cannot_draw_goes_into_its_sigma():
     checker = 0.5 + 0.2 * ((np.indices((FINE, FINE)).sum(axis=0) % 2) * 2 - 1)[..., None]
     sigma = np.full((FINE, FINE, 1), 0.01)
-    coarse, coarse_sigma = coarser_map(checker, sigma, (16, 16), 0.0, 1.0)
+    coarse, coarse_sigma, _ = coarser_map(checker, sigma, (16, 16), 0.0, 1.0)
     assert np.allclose(coarse, 0.5, atol=1e-6), "the block means of a fine checker are its middle"
     # Every resolved texel is 0.2 from what the coarse map draws there: the sigma says so.
     assert np.all(coarse_sigma > 0.18) and np.all(coarse_sigma <= PRIOR + 1e-12)
@@ -42,7 +42,7 @@ def test_texels_no_view_resolves_take_their_coarse_neighbours_value():
     answer, sigma = ramp(), np.full((FINE, FINE, 1), 0.01)
     answer[10, 10] = answer[13, 12] = 0.95  # unseen: the fit left them wherever, with the prior's spread
     sigma[10, 10] = sigma[13, 12] = PRIOR
-    coarse, _ = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
+    coarse, _, _ = coarser_map(answer, sigma, (16, 16), 0.0, 1.0)
     assert np.max(np.abs(coarse - ramp())[9:15, 9:15]) < 0.01
 
 
@@ -52,11 +52,11 @@ def test_a_coarser_map_never_mixes_two_islands():
     labels[:, 17:] = 1
     answer = np.where(labels[..., None] == 0, 0.2, 0.8)
     answer[labels < 0] = 0.5
-    coarse, coarse_sigma = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0,
-                                       atlas=IslandAtlas(labels))
+    coarse, coarse_sigma, _ = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0,
+                                          atlas=IslandAtlas(labels))
     assert np.allclose(coarse[labels == 0], 0.2, atol=1e-3) and np.allclose(coarse[labels == 1], 0.8, atol=1e-3)
     assert np.max(coarse_sigma[labels >= 0]) < 0.01, "a constant per island has no detail to miss"
-    plain, _ = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0)
+    plain, _, _ = coarser_map(answer, np.full((FINE, FINE, 1), 0.01), (8, 8), 0.0, 1.0)
     assert np.max(np.abs(plain[labels == 0] - 0.2)) > 0.1, "without the atlas the border texels would blend"
 
 

@@ -456,7 +456,7 @@ def test_a_candidates_terms_add_up_to_its_variance_and_widening_reads_as_ambigui
     terms = model.terms_map()
     np.testing.assert_allclose(terms["information"] + terms["model_spread"], region_sigma ** 2, rtol=1e-9)
     assert np.all(terms["model_spread"] > terms["information"]), "a spread beyond the texels' noise dominates"
-    _, coarse_sigma, coarse_terms = coarser_map(answer, sigma, (8, 8), 0.0, 1.0, with_terms=True)
+    _, coarse_sigma, coarse_terms = coarser_map(answer, sigma, (8, 8), 0.0, 1.0)
     np.testing.assert_allclose(coarse_terms["information"] + coarse_terms["model_spread"], coarse_sigma ** 2,
                                rtol=1e-6, atol=1e-12)
     pick = Candidate("map", answer, np.full_like(answer, 0.1), answer.size, terms={"information": sigma ** 2})
