@@ -111,6 +111,10 @@ class FittedParam:
         return self.declaration.offset_invariant
 
     @property
+    def relief(self) -> bool:
+        return self.declaration.relief
+
+    @property
     def color(self) -> bool:
         return self.declaration.color
 

@@ -28,10 +28,9 @@ within ``TOLD_APART`` standard errors of the chosen one are ones the views do no
 their answers are from the chosen one goes into its sigma (``widen_for_ambiguity``), and the report names them. A
 parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
 its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
-standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height) fitted beside other maps of its surface
-(``relief_partners``): an albedo under it can absorb its shading, which no sigma of the analysis sees. The report gives,
-per parameter, the model chosen, the regions it uses, and
-every candidate's loss. Last, where a material's metallic and base colour are both fitted, each region's other
+standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height, a normal map) fitted beside other
+maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the analysis
+sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss. Last, where a material's metallic and base colour are both fitted, each region's other
 explanation (a metal for a dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
 """
 from __future__ import annotations
@@ -71,7 +70,8 @@ def information_weighted_constant(answer: np.ndarray, sigma: np.ndarray, channel
 
 def relief_partners(problem, fp) -> list:
     """The other fitted maps of a relief's surface (``fitting.params.surface_of``: a bump map's wrapped BSDF is of its
-    surface), for a parameter seen only through its differences (a height); [] for any other.
+    surface), for a map declared to move only the shading normal (``Fittable.relief``: a height, a normal map); []
+    for any other.
 
     Why a relief beside them has no evidence of its own: under lights that do not move, a diffuse albedo scaled by the
     inverse of a relief's shading renders as the relief does, texel by texel and channel by channel, so the two fitted
@@ -81,7 +81,7 @@ def relief_partners(problem, fp) -> list:
     the maps under it"). Measured there too: with the reflectance fitted beside it, a 33 x 64 height map rendered
     better than the flat start by 1.6-1.8 % of the loss (18-21 standard errors, two fits) and ended 0.296 off against
     the start's 0.233."""
-    if not fp.offset_invariant or fp.kind != "map":
+    if not fp.relief or fp.kind != "map":
         return []
     keys = [q.key for q in problem.fitted]
     surface = surface_of(fp.key, keys)
@@ -380,9 +380,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         if fp.key in traded:
             entry["traded_with"] = traded[fp.key]
             absorbed = "the " + " and ".join(traded[fp.key]) + " fitted beside it can take up its shading"
-            entry["note"] = (f"{absorbed}, and the views do not prefer its relief to the flat start decisively: kept "
+            entry["note"] = (f"{absorbed}, and the views do not prefer its relief to its start decisively: kept "
                              "at its start" if no_evidence.get(fp.key) else
-                             f"{absorbed}, but the views prefer its relief to the flat start by more than two "
+                             f"{absorbed}, but the views prefer its relief to its start by more than two "
                              "standard errors and the margin: kept")
         elif no_evidence.get(fp.key):
             entry["note"] = "the views carry less information about it than its range does: kept at its start"

@@ -52,9 +52,9 @@ from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, textu
 class Bump(PerturbedBSDF):
     """Height-map bump mapping by central differences (see the module docstring)."""
 
-    #: What a fitter may change (materials/fittable.py): the height is seen only through its differences,
-    #: and ``scale`` is per texel, so it follows the fitted map's resolution.
-    FITTABLE = {"height": Fittable(0.0, 1.0, offset_invariant=True, companion="scale"),
+    #: What a fitter may change (materials/fittable.py): the height is seen only through its differences and
+    #: moves only the shading normal, and ``scale`` is per texel, so it follows the fitted map's resolution.
+    FITTABLE = {"height": Fittable(0.0, 1.0, offset_invariant=True, companion="scale", relief=True),
                 "scale": Fittable(0.0, 10.0)}
 
     def __init__(self, props):

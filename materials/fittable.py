@@ -23,6 +23,10 @@ Fields:
   to a colour (1). Roughness only reshapes reflections, a second-order effect
   (0.25): a texel of it needs 1/weight times more pixel observations before a
   finer map resolution is worth fitting.
+- ``relief``: it moves only the shading normal (a height, a normal map): under lights
+  that do not move, an albedo fitted beside it can take up any relief's shading, so a
+  fitter needs the renders' decisive preference before it keeps one
+  (``fitting.select.relief_partners``).
 - ``companion``: the name of a sibling parameter of the same plugin whose value
   must scale with the map's resolution (``bump``'s ``scale`` is per texel of
   ``height``): at a map ``w`` texels wide it is ``base * w / full_width``.
@@ -40,6 +44,7 @@ class Fittable:
     offset_invariant: bool = False
     signal_weight: float = 1.0
     companion: str | None = None
+    relief: bool = False
 
     def __post_init__(self):
         if not (self.hi > self.lo):

@@ -45,8 +45,9 @@ from .frames import PerturbedBSDF, check_keys, nested_bsdf, tangent_frame, textu
 class NormalMap(PerturbedBSDF):
     """Tangent-space normal mapping (see the module docstring)."""
 
-    #: The encoded normals (RGB = 0.5 m + 0.5): data, not a colour (materials/fittable.py).
-    FITTABLE = {"normals": Fittable(0.0, 1.0)}
+    #: The encoded normals (RGB = 0.5 m + 0.5): data, not a colour, that moves only the shading normal
+    #: (materials/fittable.py).
+    FITTABLE = {"normals": Fittable(0.0, 1.0, relief=True)}
 
     def __init__(self, props):
         check_keys(props, "normal_map", {"bsdf", "normals", "flip_y"})

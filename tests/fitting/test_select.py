@@ -19,6 +19,26 @@ def test_a_nested_bsdf_is_of_its_wrappers_surface():
     assert surface_of(keys[1], keys[1:]) == "plane.bsdf.bsdf", "no wrapper fitted: its own material"
 
 
+def _relief_problem(preset: str, params: list):
+    return Problem.build(config_from_dict({
+        "scene": {"preset": preset, "options": {"lighting": "photometric", "size": [16, 16]}, "max_depth": 2},
+        "target": {"views": 2, "resolution": 16, "spp": 4, "held_out": 0, "placement": "upper", "up": [0, 0, 1],
+                   "elevation": [55, 85], "distance": 1.6},
+        "fit": {"params": params, "progress": False, "start_resolution": 8, "max_resolution": 8}}))
+
+
+@pytest.mark.parametrize("preset, relief", [("bump", "height"), ("normal_map", "normals")])
+def test_a_height_or_a_normal_map_trades_with_the_maps_of_its_surface_only(preset, relief):
+    """The parameters a plugin declares to move only the shading normal (``Fittable.relief``) have as partners the
+    fitted maps of the BSDF they wrap; nothing else has partners."""
+    problem = _relief_problem(preset, [relief, "reflectance"])
+    by_name = {fp.name: fp for fp in problem.fitted}
+    assert [q.name for q in select.relief_partners(problem, by_name[relief])] == ["reflectance"]
+    assert select.relief_partners(problem, by_name["reflectance"]) == [], "an albedo is no relief"
+    alone = _relief_problem(preset, [relief])
+    assert select.relief_partners(alone, alone.fitted[0]) == []
+
+
 def _bump_plane(params):
     """The bump preset's plane under its red, green and blue lights, with a smooth relief (two sine periods), as
     the fit's problem; and its answers: the truth, the relief's amplitude to be scaled."""
@@ -79,6 +99,6 @@ def test_a_relief_the_renders_prefer_decisively_stays_a_map_beside_a_fitted_albe
     best = min(v for k, v in full["evidence"].items() if k != "held")
     assert full["evidence"]["held"] - best > select.OVERRULE_MARGIN * best, full
     assert full["model"] == "map" and full["traded_with"] == ["reflectance"], full
-    assert "prefer its relief to the flat start" in full["note"]
+    assert "prefer its relief to its start" in full["note"]
     warning = warning_for(next(fp for fp in problem.fitted if fp.name == "height"), full)
     assert warning is None or "kept at its start" not in warning
