@@ -30,8 +30,9 @@ parameter whose one-value sigma is most of its range's spread has no evidence in
 its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
 standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height, a normal map) fitted beside other
 maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the analysis
-sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss. Last, where a material's metallic and base colour are both fitted, each region's other
-explanation (a metal for a dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
+sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss. Last,
+where a material's metallic and base colour are both fitted, each region's other explanation (a metal for a
+dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
 """
 from __future__ import annotations
 
