@@ -148,8 +148,8 @@ def analyse_param(name: str, case: dict, problem, fp, folder: Path) -> dict | No
     map_file, sigma_file = folder / "maps" / f"{base}.exr", folder / "uncertainty" / f"{base}.exr"
     if fp.truth_metric is None or fp.metric_shape is None or not map_file.exists() or not sigma_file.exists():
         return None
-    # On the metric grid as the report reads it (``Problem.map_errors``: resampled to the grid of the truth's box average).
-    fitted = resize(read_image(map_file).astype(np.float64)[..., : fp.channels], tuple(fp.metric_shape))
+    # On the metric grid as the report reads it (``Problem.map_errors``, ``FittedParam.on_metric_grid``).
+    fitted = fp.on_metric_grid(read_image(map_file).astype(np.float64)[..., : fp.channels])
     sigma = read_image(sigma_file).astype(np.float64)[..., : fp.channels]
     sigma = np.sqrt(np.maximum(resize(sigma * sigma, tuple(fp.metric_shape)), 0.0)).max(axis=-1)
     truth = np.asarray(fp.truth_metric, np.float64)

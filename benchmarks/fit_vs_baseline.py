@@ -198,15 +198,8 @@ def run_case(name, case, quick: bool):
 
 
 def _as_metric(value, fp):
-    """A map as the metric sees it: bilinear up to 4x the metric resolution, box-averaged down to it."""
-    from fitting.resample import resize
-
-    value = np.asarray(value, np.float64)
-    value = value[..., None] if value.ndim == 2 else value
-    h, w = fp.metric_shape
-    if value.shape[0] < 4 * h:
-        value = resize(value, (4 * h, 4 * w))
-    return resize(value, (h, w))[..., 0]
+    """A map as the metric sees it (``FittedParam.on_metric_grid``: within islands on an atlas), one channel."""
+    return fp.on_metric_grid(value)[..., 0]
 
 
 def map_panels(ours, base) -> list:

@@ -74,6 +74,12 @@ def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bo
         if cov.shape != tuple(resolution):
             cov = resize(cov, resolution)
         mask = cov > 0
+    return grid_rmse(f, t, mask, offset_invariant)
+
+
+def grid_rmse(fitted, truth, mask, offset_invariant: bool = False) -> dict:
+    """``map_rmse``'s figures for a fitted map and the truth already on one grid (h, w, C), over ``mask`` (h, w)."""
+    f, t, mask = np.asarray(fitted, np.float64), np.asarray(truth, np.float64), np.asarray(mask, bool)
     if not mask.any():
         return {"rmse": float("nan"), "seen_fraction": 0.0, "texels": 0}
     fs, ts = f[mask], t[mask]
@@ -86,6 +92,77 @@ def map_rmse(fitted, truth, coverage=None, resolution=None, offset_invariant: bo
         fs, ts = fs / span, ts / span
     return {"rmse": float(np.sqrt(np.mean((fs - ts) ** 2))), "seen_fraction": float(mask.mean()),
             "texels": int(mask.sum())}
+
+
+class IslandGrid:
+    """The metric grid of a map on a UV atlas: each grid texel holds the mean over the texels of *its own* island
+    (the island most of its texels belong to, ``fitting.islands.majority_labels``) of the truth at the texture's
+    resolution, or of a map finer than the grid (a region model on its partition's grid); a map on the grid is
+    compared texel for texel, and a coarser one interpolated bilinearly onto it, as ``map_rmse`` does. A grid
+    texel that holds no island texel (a gutter) is no surface, and is not scored (``surface``).
+
+    Why: a plain box average mixes texels of far-apart parts of the surface and the gutters' fill, values no
+    render shows. Measured on the ``atlas`` corpus case (54 shuffled islands, roughness on a 32² grid): the
+    truth brought down within its islands renders within 1 % of the truth's loss, yet read 0.059 off the plain
+    box; the constant start read 0.072 where it is 0.115 off the islands' texels (docs/fitting.md, "The metric
+    grid on an atlas")."""
+
+    def __init__(self, texture_labels: np.ndarray, shape):
+        from .islands import majority_labels
+
+        self.texture_labels = np.asarray(texture_labels, np.int64)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.labels = majority_labels(self.texture_labels, self.shape)
+        self._by_shape = {}
+        self.surface = self._operator(self.texture_labels.shape)[2].reshape(self.shape) > 0
+
+    def _labels_at(self, shape) -> np.ndarray:
+        from .islands import majority_labels, parent_texels
+
+        if tuple(shape) == self.texture_labels.shape:
+            return self.texture_labels
+        if shape[0] * shape[1] > self.texture_labels.size:  # finer than the texture: nearest
+            return self.texture_labels.ravel()[parent_texels(shape, self.texture_labels.shape)].reshape(shape)
+        return majority_labels(self.texture_labels, shape)
+
+    def _operator(self, shape) -> tuple:
+        """(parent, keep, counts) for images of (h, w) ``shape``: each texel's grid texel, whether it is of that
+        grid texel's island, and how many such texels each grid texel holds."""
+        from .islands import parent_texels
+
+        shape = (int(shape[0]), int(shape[1]))
+        if shape in self._by_shape:
+            return self._by_shape[shape]
+        labels = self._labels_at(shape).ravel()
+        parent = parent_texels(shape, self.shape)
+        keep = (labels >= 0) & (labels == self.labels.ravel()[parent])
+        counts = np.bincount(parent[keep], minlength=self.shape[0] * self.shape[1]).astype(np.float64)
+        if shape != self.texture_labels.shape:  # the texture's own (a 2048² one: 36 MB) is used once or twice
+            self._by_shape[shape] = (parent, keep, counts)
+        return parent, keep, counts
+
+    def mean(self, image) -> np.ndarray:
+        """(h, w, C): the island means of ``image`` (H, W[, C]) at its own resolution; a grid texel with none of
+        its island's texels there takes the plain box average (it is no surface, or too small at that
+        resolution, and is not scored)."""
+        image = np.asarray(image, np.float64)
+        image = image.reshape(*image.shape[:2], -1)
+        parent, keep, counts = self._operator(image.shape[:2])
+        flat = image.reshape(-1, image.shape[-1])
+        sums = np.stack([np.bincount(parent[keep], weights=flat[keep, c], minlength=counts.size)
+                         for c in range(flat.shape[1])], -1)
+        plain = resize(image, self.shape).reshape(counts.size, -1)
+        out = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1.0)[:, None], plain)
+        return out.reshape(*self.shape, -1)
+
+    def answer(self, image) -> np.ndarray:
+        """(h, w, C): a fitted map on the grid: one coarser than the grid interpolated bilinearly onto it (as the
+        renderer reads it between texel centres), one finer brought down island by island."""
+        image = np.asarray(image, np.float64)
+        image = image.reshape(*image.shape[:2], -1)
+        if image.shape[0] < self.shape[0] or image.shape[1] < self.shape[1]:
+            image = resize(image, self.shape)
+        return self.mean(image)
 
 
 def error_by_group(fitted, truth, sigma, seen, groups: dict, offset_invariant: bool = False) -> dict:
@@ -136,4 +213,4 @@ def psnr(image, target, peak: float | None = None) -> float:
     return float("inf") if mse == 0 else float(10 * np.log10(peak * peak / mse))
 
 
-__all__ = ["seen_mask", "resolved_mask", "map_rmse", "error_by_group", "psnr"]
+__all__ = ["seen_mask", "resolved_mask", "map_rmse", "grid_rmse", "IslandGrid", "error_by_group", "psnr"]

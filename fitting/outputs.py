@@ -373,13 +373,8 @@ def write_truth_and_error(out: Path, fp, answer: np.ndarray):
     """``truth/<name>.png`` and ``error/<name>.png`` (4x |fit - truth| on the seen texels) on the metric grid."""
     if fp.truth is None or fp.metric_shape is None:
         return
-    from .resample import resize
-
     truth = fp.truth_metric
-    answer = np.asarray(answer, np.float64)
-    if answer.ndim == 1:
-        answer = np.broadcast_to(answer[: fp.channels], (*fp.metric_shape, fp.channels))
-    fitted = resize(answer, fp.metric_shape)
+    fitted = fp.on_metric_grid(answer)
     lo, hi = fp.mapping.lo, fp.mapping.hi
     seen = fp.metric_coverage > 0
     err = np.abs(fitted - truth).mean(axis=-1) / (hi - lo)

@@ -105,6 +105,21 @@ class FittedParam:
     companion_base: float | None = None
     #: The map's UV islands at its finest level (``fitting.islands.IslandAtlas``); None: one island, or none.
     islands: object | None = None
+    #: The metric grid's islands (``fitting.metrics.IslandGrid``) where the meshes' UVs form several, whatever
+    #: ``fit.islands`` says (the metric is the scene's, not the method's); None: one island, or none.
+    metric_islands: object | None = None
+
+    def on_metric_grid(self, answer) -> np.ndarray:
+        """(h, w, C) the answer (physical, a map at any level or one value) on the metric grid, as the report
+        scores it: a constant fills every texel; on a UV atlas, each grid texel takes its own island's texels
+        (``metric_islands``); elsewhere the plain resampling (``fitting.resample.resize``)."""
+        value = np.asarray(answer, np.float64)
+        if self.kind == "constant" or value.ndim == 1:
+            return np.array(np.broadcast_to(value.ravel()[: self.channels], (*self.metric_shape, self.channels)))
+        value = value.reshape(*value.shape[:2], -1)
+        if self.metric_islands is not None:
+            return self.metric_islands.answer(value)
+        return resize(value, self.metric_shape)
 
     @property
     def offset_invariant(self) -> bool:

@@ -27,7 +27,7 @@ import mitsuba as mi
 
 from .config import ConfigError, FitConfig
 from .islands import atlas_for, mesh_uv_triangles, triangle_islands
-from .metrics import map_rmse, resolved_mask
+from .metrics import IslandGrid, grid_rmse, map_rmse, resolved_mask
 from .params import FittedParam, build_params, check_start_values, fittable_keys, resolve
 from .resample import choose_finest, ladder, level_shape, resize
 from .views import (load_scene, load_targets, place_cameras, render_targets, shapes_for_key, splat_counts,
@@ -108,7 +108,7 @@ class Problem:
     def _observe(self):
         """Coverage, ladder and metric grid of every map, from the fitted views' pixel hits."""
         settings = self.config.fit
-        uv_by_shapes = {}
+        uv_by_shapes, texture_islands = {}, {}
         for fp in self.fitted:
             shapes = shapes_for_key(self.scene, fp.key)
             ids = tuple(sorted(s.id() for s in shapes))
@@ -130,7 +130,21 @@ class Problem:
             fp.metric_shape = level_shape(settings.metric_resolution or fp.levels[-1], fp.full_shape)
             fp.coverage = splat_counts(uv, level_shape(fp.levels[-1], fp.full_shape))
             fp.metric_coverage = splat_counts(uv, fp.metric_shape)
-            fp.truth_metric = None if fp.truth is None else resize(fp.truth, fp.metric_shape)
+            texture = (ids, tuple(fp.full_shape[:2]))
+            if texture not in texture_islands:
+                atlas = atlas_for(shapes, fp.full_shape[:2])
+                texture_islands[texture] = None if atlas is None else atlas.fine_labels
+            if texture_islands[texture] is not None:
+                # The metric is the scene's: scored within islands whether or not the fit resamples within them.
+                fp.metric_islands = IslandGrid(texture_islands[texture], fp.metric_shape)
+                fp.metric_coverage = np.where(fp.metric_islands.surface, fp.metric_coverage, 0.0)
+            if fp.truth is None:
+                fp.truth_metric = None
+            elif fp.metric_islands is not None:
+                truth = np.asarray(fp.truth, np.float64)
+                fp.truth_metric = fp.metric_islands.mean(truth.reshape(*truth.shape[:2], -1))
+            else:
+                fp.truth_metric = resize(fp.truth, fp.metric_shape)
             fp.seen_fraction = float(np.mean(fp.metric_coverage > 0))
             fp.resolved = resolved_mask(fp.metric_coverage)
             fp.resolved_fraction = float(np.mean(fp.resolved))
@@ -191,6 +205,9 @@ class Problem:
             value = np.asarray(answers[fp.key], np.float64)
             if fp.metric_shape is None:  # a scene constant against its true value
                 r = map_rmse(value, fp.truth)
+            elif fp.metric_islands is not None:
+                mask = fp.resolved if resolved else fp.metric_coverage > 0
+                r = grid_rmse(fp.on_metric_grid(value), fp.truth_metric, mask, fp.offset_invariant)
             else:
                 if fp.kind == "constant":  # every texel of the grid holds the constant
                     value = np.broadcast_to(value.ravel()[: fp.channels], (*fp.metric_shape, fp.channels))

@@ -972,7 +972,7 @@ def summarise(problem, fp, answer, sigma, terms: dict | None = None) -> dict:
         out["unidentifiable_by"] = {name: float((wide & where).sum() / max(seen.sum(), 1))
                                     for name, where in _largest_term(on_grid).items() if (wide & where).any()}
     if fp.truth is not None:
-        fit = resize(ans, grid)
+        fit = fp.on_metric_grid(ans)
         truth = fp.truth_metric
         if fp.offset_invariant:  # only differences are seen: compare after removing the seen means
             fit = fit - fit[seen].mean(axis=0)

@@ -274,3 +274,54 @@ def test_the_switch_must_be_a_boolean():
 
     with pytest.raises(ConfigError, match="fit.islands"):
         make_config({"ball": quad("ball")}, ["roughness"], islands="yes")
+
+
+# ---------------------------------------------------------------- the metric grid
+def test_the_metric_grid_scores_each_texel_within_its_own_island(atlas):
+    from fitting.metrics import IslandGrid, grid_rmse
+
+    labels = atlas.fine_labels
+    truth = per_island_constant(labels, gutter=9.0)[..., :1]
+    grid = IslandGrid(labels, (8, 8))
+    on_grid = grid.mean(truth)
+    surface = grid.surface
+    # Each grid texel holds its own island's value, never a blend with another island or the gutters' fill.
+    expected = per_island_constant(grid.labels, gutter=9.0)[..., :1]
+    assert np.allclose(on_grid[surface], expected[surface])
+    plain = resize(truth, (8, 8))
+    assert np.abs(plain[surface] - expected[surface]).max() > 0.5, "the plain box blends islands and gutters"
+    # A grid texel with no island texel is no surface: none is scored there.
+    assert not surface[grid.labels < 0].any() and surface[grid.labels >= 0].all()
+    # The truth itself, at the texture's resolution, scores 0; a map on the grid is compared texel for texel.
+    assert grid_rmse(grid.answer(truth), on_grid, surface)["rmse"] < 1e-12
+    assert np.allclose(grid.answer(on_grid), on_grid)
+    # A constant is scored against every island's texels (0.1, 0.3, 0.5, 0.7), not against their blend.
+    constant = np.full((8, 8, 1), 0.4)
+    error = grid_rmse(constant, on_grid, surface)["rmse"]
+    assert error == pytest.approx(np.sqrt(np.mean((expected[surface] - 0.4) ** 2)))
+
+
+def test_an_atlas_problem_scores_its_maps_within_islands_whatever_the_fit_resamples():
+    from fitting.problem import Problem
+    from scenes.images import bitmap_texture
+
+    sphere = AtlasSphere(patches=1, gutter=0.12, quads=2, seed=1)  # 6 islands on a 3 x 3 grid
+    labels = sphere.island_map(64)
+    truth = np.where(labels >= 0, 0.2 + 0.12 * np.maximum(labels, 0), 0.0)[..., None].astype(np.float32)
+    bsdf = {"type": "principled", "roughness": bitmap_texture(truth, "linear", 1)}
+    for islands in (True, False):
+        problem = Problem.build(make_config({"ball": sphere.mesh("ball", bsdf)}, ["roughness"], res=16, views=4,
+                                            start_resolution=4, max_resolution=8, islands=islands))
+        fp = problem.fitted[0]
+        assert fp.metric_islands is not None, "the metric is the scene's, on or off"
+        assert fp.metric_shape == (8, 8)
+        seen = fp.metric_coverage > 0
+        assert seen.any() and not seen[~fp.metric_islands.surface].any()
+        # The truth brought down within its islands scores 0; the plain box of the truth (gutters at 0) does not.
+        within = fp.metric_islands.mean(truth)
+        assert problem.map_errors({fp.key: within})["roughness"] < 1e-9
+        assert problem.map_errors({fp.key: resize(truth, (8, 8))})["roughness"] > 0.02
+        # A constant is scored against every texel of the islands.
+        value = np.asarray(fp.truth_metric)[seen]
+        expected = float(np.sqrt(np.mean((value - 0.4) ** 2)))
+        assert problem.map_errors({fp.key: np.array([0.4])})["roughness"] == pytest.approx(expected)
