@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .islands import majority_labels, parent_texels
 from .resample import resize
 
 
@@ -104,12 +105,10 @@ class IslandGrid:
     Why: a plain box average mixes texels of far-apart parts of the surface and the gutters' fill, values no
     render shows. Measured on the ``atlas`` corpus case (54 shuffled islands, roughness on a 32² grid): the
     truth brought down within its islands renders within 1 % of the truth's loss, yet read 0.059 off the plain
-    box; the constant start read 0.072 where it is 0.115 off the islands' texels (docs/fitting.md, "The metric
-    grid on an atlas")."""
+    box; the constant start read 0.072 where it is 0.115 off the islands' texels (docs/fitting.md, "Observation and
+    metrics"; ``benchmarks/atlas_metric.py``)."""
 
     def __init__(self, texture_labels: np.ndarray, shape):
-        from .islands import majority_labels
-
         self.texture_labels = np.asarray(texture_labels, np.int64)
         self.shape = (int(shape[0]), int(shape[1]))
         self.labels = majority_labels(self.texture_labels, self.shape)
@@ -117,8 +116,6 @@ class IslandGrid:
         self.surface = self._operator(self.texture_labels.shape)[2].reshape(self.shape) > 0
 
     def _labels_at(self, shape) -> np.ndarray:
-        from .islands import majority_labels, parent_texels
-
         if tuple(shape) == self.texture_labels.shape:
             return self.texture_labels
         if shape[0] * shape[1] > self.texture_labels.size:  # finer than the texture: nearest
@@ -128,8 +125,6 @@ class IslandGrid:
     def _operator(self, shape) -> tuple:
         """(parent, keep, counts) for images of (h, w) ``shape``: each texel's grid texel, whether it is of that
         grid texel's island, and how many such texels each grid texel holds."""
-        from .islands import parent_texels
-
         shape = (int(shape[0]), int(shape[1]))
         if shape in self._by_shape:
             return self._by_shape[shape]

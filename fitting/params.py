@@ -112,12 +112,16 @@ class FittedParam:
     def on_metric_grid(self, answer) -> np.ndarray:
         """(h, w, C) the answer (physical, a map at any level or one value) on the metric grid, as the report
         scores it: a constant fills every texel; on a UV atlas, each grid texel takes its own island's texels
-        (``metric_islands``); elsewhere the plain resampling (``fitting.resample.resize``)."""
+        (``metric_islands``), a coarse ladder level first brought to the finest within islands as the fit renders
+        it (``render_value``); elsewhere the plain resampling (``fitting.resample.resize``)."""
         value = np.asarray(answer, np.float64)
         if self.kind == "constant" or value.ndim == 1:
             return np.array(np.broadcast_to(value.ravel()[: self.channels], (*self.metric_shape, self.channels)))
         value = value.reshape(*value.shape[:2], -1)
         if self.metric_islands is not None:
+            finest = None if self.islands is None else self.islands.fine_shape
+            if finest is not None and (value.shape[0] < finest[0] or value.shape[1] < finest[1]):
+                value = self.islands.resize(value, finest)
             return self.metric_islands.answer(value)
         return resize(value, self.metric_shape)
 

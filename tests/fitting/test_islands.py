@@ -321,6 +321,11 @@ def test_an_atlas_problem_scores_its_maps_within_islands_whatever_the_fit_resamp
         within = fp.metric_islands.mean(truth)
         assert problem.map_errors({fp.key: within})["roughness"] < 1e-9
         assert problem.map_errors({fp.key: resize(truth, (8, 8))})["roughness"] > 0.02
+        if islands:  # a coarse level is scored as the fit renders it: brought to the finest within islands
+            coarse = fp.islands.resize(within, (4, 4))
+            plain = fp.metric_islands.answer(coarse)  # bilinear onto the grid, across islands
+            seen_error = problem.map_errors({fp.key: coarse})["roughness"]
+            assert seen_error < 0.8 * float(np.sqrt(np.mean((plain - within)[seen] ** 2)))  # 0.057 against 0.094
         # A constant is scored against every texel of the islands.
         value = np.asarray(fp.truth_metric)[seen]
         expected = float(np.sqrt(np.mean((value - 0.4) ** 2)))
