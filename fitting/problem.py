@@ -205,14 +205,9 @@ class Problem:
             value = np.asarray(answers[fp.key], np.float64)
             if fp.metric_shape is None:  # a scene constant against its true value
                 r = map_rmse(value, fp.truth)
-            elif fp.metric_islands is not None:
+            else:  # on the grid as every score reads it: a constant fills every texel, an atlas is read within islands
                 mask = fp.resolved if resolved else fp.metric_coverage > 0
                 r = grid_rmse(fp.on_metric_grid(value), fp.truth_metric, mask, fp.offset_invariant)
-            else:
-                if fp.kind == "constant":  # every texel of the grid holds the constant
-                    value = np.broadcast_to(value.ravel()[: fp.channels], (*fp.metric_shape, fp.channels))
-                r = map_rmse(value, fp.truth_metric, fp.metric_coverage, fp.metric_shape, fp.offset_invariant,
-                             mask=fp.resolved if resolved else None)
             errors[fp.name] = r["rmse"]
         return errors
 
