@@ -22,7 +22,8 @@ Procedural cases (no asset needed; every truth is generated here, seeded):
   only the grazing rim keeps a signal of a few per cent; tests/scenes/test_corpus_cases.py).
 
 Real cases (skipped where ``../shared/assets`` or ``$PBRFIT_ASSETS`` lacks the file): WaterBottle under
-the ``sky`` and under two LDR panoramas, TwoSidedPlane, the course's metalness sphere and bump plane
+the ``sky`` and under two LDR panoramas, TwoSidedPlane, the Duck (whose roughness and metallic are one value
+each: no method change was measured on it before it joined), the course's metalness sphere and bump plane
 in the set-ups of ``examples/metalness.toml`` and ``examples/bump_height.toml``; each also as a joint fit
 (``*_joint``) where the base colour is unknown too.
 
@@ -278,6 +279,17 @@ def _two_sided_plane(joint: bool):
                  GLTF_VIEWS, ["roughness", "metallic"], "base_color", joint)
 
 
+def _duck(joint: bool):
+    """The course's Duck, held out from the method's development: its material has a base-colour texture and no
+    metallic-roughness one, so its roughness (glTF's default factor, 1) and metallic (0) are one value each."""
+    model = _asset("models", "Duck", "Duck.glb")
+    if model is None:
+        return None
+    return _real("Duck under the sky (roughness and metallic: the material's factors)",
+                 {"gltf": str(model), "environment": "sky", "max_depth": 2},
+                 GLTF_VIEWS, ["roughness", "metallic"], "base_color", joint)
+
+
 def _metalness(joint: bool):
     """examples/metalness.toml's scene and views; the phong plugin's base colour is ``diffuse``."""
     path = _asset("tp", "metalnessmap.png")
@@ -302,7 +314,7 @@ def _real_cases() -> dict:
     builders = {"waterbottle_sky": lambda joint: _waterbottle("sky", joint)}
     for name in PANORAMAS:
         builders[f"waterbottle_{name}"] = lambda joint, name=name: _waterbottle(name, joint)
-    builders.update(two_sided_plane=_two_sided_plane, metalness=_metalness, bump=_bump)
+    builders.update(two_sided_plane=_two_sided_plane, duck=_duck, metalness=_metalness, bump=_bump)
     cases = {}
     for name, build in builders.items():
         cases[name] = lambda build=build: build(False)

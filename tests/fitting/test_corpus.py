@@ -47,7 +47,7 @@ def test_the_benchmarks_module_reexports_the_package():
     from benchmarks import corpus_cases
 
     assert corpus_cases.cases is corpus.cases and corpus_cases.case_dark is corpus.case_dark
-    assert set(corpus_cases.cases()) == set(corpus.cases()) and len(corpus.cases()) == 20
+    assert set(corpus_cases.cases()) == set(corpus.cases()) and len(corpus.cases()) == 22
 
 
 def _run_record(path, seconds, cases):

@@ -197,7 +197,7 @@ def test_uniform_sky_hides_roughness_where_the_sphere_faces_the_views():
 
 def test_real_cases_skip_cleanly_without_assets(tmp_path, monkeypatch):
     monkeypatch.setenv("PBRFIT_ASSETS", str(tmp_path))
-    assert len(cc.REAL) == 12  # six set-ups, each also as a joint fit
+    assert len(cc.REAL) == 14  # seven set-ups, each also as a joint fit
     for name, build in cc.REAL.items():
         assert build() is None, name
 
@@ -214,6 +214,22 @@ def test_real_cases_add_the_base_colour_in_their_joint_fit():
         assert set(case["config"]["fit"]) == {"params"}
         assert joint["config"]["fit"]["params"][:len(known)] == known
         assert len(joint["config"]["fit"]["params"]) == len(known) + 1
+
+
+def test_the_duck_fits_one_roughness_and_one_metallic_beside_its_colour_map():
+    # A held-out asset whose roughness and metallic are its material's factors: the corpus's only real case
+    # where the truth of those two is a single value, so the fit's answer there is a constant, not a map.
+    from fitting.params import build_params
+    from fitting.views import load_scene
+
+    case = cc.REAL["duck_joint"]()
+    if case is None:
+        pytest.skip("shared assets absent")
+    config = config_from_dict(case["config"])
+    fitted = {fp.name: fp for fp in build_params(config.fit, mi.traverse(load_scene(config)), config.source)}
+    assert [fitted[n].kind for n in ("roughness", "metallic", "base_color")] == ["constant", "constant", "map"]
+    assert fitted["roughness"].truth.tolist() == [1.0] and fitted["metallic"].truth.tolist() == [0.0]
+    assert fitted["base_color"].channels == 3 and np.ptp(fitted["base_color"].truth) > 0.3
 
 
 # ---------------------------------------------------------------- the runner
