@@ -18,7 +18,12 @@ After a fit, each map has these candidate answers, from the most degrees of free
   model's fit converges to where the problem is locally linear);
 - ``held``: the start value (the views say nothing that improves on it).
 
-A parameter fitted as a constant has the last two. The candidates are judged on every view (the fitted
+A parameter fitted as a constant has the last two, and between them, where a channel of its value lies within
+``END_SIGMAS`` sigma of an end of its range, that value with the channel on the end, held there
+(``at_range_end``): the sigmoid that keeps a fitted value inside its range never reaches the end itself, where
+an asset's factors often lie (glTF's default roughness is 1; a dielectric's metallic is 0).
+
+The candidates are judged on every view (the fitted
 ones charged for each degree of freedom, the held-out ones as they are: ``HeldOutJudge``), rendered at
 common random numbers so that the difference between two candidates is not render noise. Starting from
 every parameter as a map, each parameter's candidates are tried in turn, the others held at their current
@@ -58,6 +63,10 @@ OVERRULE_MARGIN = 0.05
 #: Whether a relief fitted beside other maps of its surface is judged as one without evidence (``relief_partners``;
 #: read at each selection, so that a reanalysis can turn it off).
 RELIEF_PARTNERS = True
+#: A fitted constant's channel within this many sigma of an end of its range is also offered on that end
+#: (``at_range_end``), under the label ``AT_END``.
+END_SIGMAS = 2.0
+AT_END = "on its range's end"
 #: Candidates whose loss is within this many standard errors of the chosen one's are *not told apart* by the views:
 #: their answers' differences from the chosen answer go into its sigma (see ``widen_for_ambiguity``).
 TOLD_APART = 1.0
@@ -177,6 +186,21 @@ class Candidate:
         return f"{self.model}: {self.detail}" if self.detail else self.model
 
 
+def at_range_end(answer, sigma, lo: float, hi: float) -> np.ndarray | None:
+    """``answer`` with each channel that lies within ``END_SIGMAS`` sigma of an end of [lo, hi] put on that end, or
+    None where no channel does. A sigmoid's answer only approaches an end (a glTF factor left at its default,
+    roughness 1 or metallic 0, ends at 0.995 or 3e-5), so the value on the end is offered as a candidate of its own,
+    held there (no degree of freedom), and the renders judge it like any other."""
+    answer = np.asarray(answer, np.float64)
+    sigma = np.broadcast_to(np.asarray(sigma, np.float64), answer.shape)
+    near_lo, near_hi = answer - lo <= END_SIGMAS * sigma, hi - answer <= END_SIGMAS * sigma
+    lower_is_nearer = answer - lo <= hi - answer  # should a wide sigma reach both ends
+    snapped = np.where(near_lo & (lower_is_nearer | ~near_hi), lo, np.where(near_hi, hi, answer))
+    if np.array_equal(snapped, answer):
+        return None
+    return snapped
+
+
 def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, whole_variance=None,
                    terms=None, constant_terms=None, offered=None) -> list:
     """The candidates of one parameter, most complex first (see the module docstring). ``whole_variance``
@@ -190,7 +214,10 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
     prior = np.full(answer.shape, (fp.mapping.hi - fp.mapping.lo) / np.sqrt(12.0))
     held = Candidate("held", start, prior, 0, terms={"information": prior ** 2})  # what the views left: the prior
     if fp.kind != "map":
-        return [Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels, terms=terms), held]
+        fitted = Candidate("constant", answer, np.asarray(sigma, np.float64), fp.channels, terms=terms)
+        at_end = at_range_end(answer, sigma, fp.mapping.lo, fp.mapping.hi)
+        ends = [] if at_end is None else [replace(fitted, answer=at_end, dof=0, detail=AT_END)]
+        return [fitted] + ends + [held]
     sigma = np.asarray(sigma, np.float64)
     fine = Candidate("map", answer, sigma, int(answer.size), resolution=tuple(answer.shape[:2]), terms=terms)
     lo, hi = fp.mapping.lo, fp.mapping.hi
@@ -484,6 +511,7 @@ def fill_unseen(fp, pick: Candidate, options: list):
     return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
-__all__ = ["select_models", "widen_for_ambiguity", "with_ambiguity", "Comparison", "TOLD_APART",
+__all__ = ["select_models", "widen_for_ambiguity", "at_range_end", "END_SIGMAS", "AT_END", "with_ambiguity",
+           "Comparison", "TOLD_APART",
            "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners",
            "Candidate", "candidates_for", "ORDER"]

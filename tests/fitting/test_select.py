@@ -1,10 +1,12 @@
-"""A relief beside the maps under it (fitting/select.py: ``relief_partners``; fitting/params.py: ``surface_of``)."""
+"""Model selection's candidates (fitting/select.py): a relief beside the maps under it (``relief_partners``;
+fitting/params.py: ``surface_of``), and a constant on its range's end (``at_range_end``)."""
 import numpy as np
 import pytest
 
 import materials  # noqa: F401
 
-from fitting import config_from_dict, select
+from fit_fixtures import make_config, sphere_scene
+from fitting import config_from_dict, fit, select
 from fitting.params import surface_of
 from fitting.problem import Problem
 from fitting.resample import resize
@@ -102,3 +104,25 @@ def test_a_relief_the_renders_prefer_decisively_stays_a_map_beside_a_fitted_albe
     assert "prefer its relief to its start" in full["note"]
     warning = warning_for(next(fp for fp in problem.fitted if fp.name == "height"), full)
     assert warning is None or "kept at its start" not in warning
+
+
+def test_a_value_within_two_sigma_of_its_ranges_end_is_offered_on_the_end():
+    # Per channel: 0.995 +- 0.014 reaches 1, 3e-5 +- 0.0017 reaches 0, 0.5 +- 0.01 stays where it is.
+    on_end = select.at_range_end(np.array([0.995, 3e-5, 0.5]), np.array([0.014, 0.0017, 0.01]), 0.0, 1.0)
+    assert on_end.tolist() == [1.0, 0.0, 0.5]
+    assert select.at_range_end(np.array([0.9]), np.array([0.04]), 0.0, 1.0) is None, "2.5 sigma from 1: not offered"
+    # A sigma wide enough to reach both ends puts the value on the nearer one; a narrowed range has its own ends.
+    assert select.at_range_end(np.array([0.4]), np.array([0.3]), 0.0, 1.0).tolist() == [0.0]
+    assert select.at_range_end(np.array([0.88]), np.array([0.02]), 0.1, 0.9).tolist() == [0.9]
+    assert select.at_range_end(np.array([1.0]), np.array([0.01]), 0.0, 1.0) is None, "already on it (a clamp)"
+
+
+def test_a_constant_on_its_ranges_end_is_judged_by_the_renders_and_kept_exactly_there():
+    """A gold sphere's metallic is 1, which the sigmoid that keeps a fitted value inside its range only approaches:
+    the value on the end is a candidate of its own, and the renders prefer it to the fitted 0.99 or so."""
+    result = fit(make_config(sphere_scene(0.3), ["metallic"], res=24, views=4, iterations=150, spp=4))
+    p = result.report["params"]["metallic"]
+    end = f"constant: {select.AT_END}"
+    assert end in p["evidence"] and p["evidence"][end] <= p["evidence"]["constant"], p["evidence"]
+    assert result.maps["metallic"].ravel().tolist() == [1.0] and p["rmse_seen"] == 0.0
+    assert p["model"] == "constant" and p["calibration"] == 1.0
