@@ -23,20 +23,19 @@ A parameter fitted as a constant has the last two, and between them, where a cha
 (``at_range_end``): the sigmoid that keeps a fitted value inside its range never reaches the end itself, where
 an asset's factors often lie (glTF's default roughness is 1; a dielectric's metallic is 0).
 
-The candidates are judged on every view (the fitted
-ones charged for each degree of freedom, the held-out ones as they are: ``HeldOutJudge``), rendered at
-common random numbers so that the difference between two candidates is not render noise. Starting from
-every parameter as a map, each parameter's candidates are tried in turn, the others held at their current
-choice, and a candidate replaces the current choice when its loss is not larger (a simpler candidate wins
-a tie). The standard error of each difference is reported beside it (tiles of pixels, ``TILE``). Candidates
-within ``TOLD_APART`` standard errors of the chosen one are ones the views do not tell apart from it: how far
-their answers are from the chosen one goes into its sigma (``widen_for_ambiguity``), and the report names them. A
-parameter whose one-value sigma is most of its range's spread has no evidence in the views and is held at
-its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
+The candidates are judged on every view (the fitted ones charged for each degree of freedom, the held-out ones as
+they are: ``HeldOutJudge``), rendered at common random numbers so that the difference between two candidates is
+not render noise. Starting from every parameter as a map, each parameter's candidates are tried in turn, the
+others held at their current choice, and a candidate replaces the current choice when its loss is not larger (a
+simpler candidate wins a tie). The standard error of each difference is reported beside it (tiles of pixels,
+``TILE``). Candidates within ``TOLD_APART`` standard errors of the chosen one are ones the views do not tell apart
+from it: how far their answers are from the chosen one goes into its sigma (``widen_for_ambiguity``), and the
+report names them. A parameter whose one-value sigma is most of its range's spread has no evidence in the views
+and is held at its start (``NO_EVIDENCE``), unless the views prefer the fitted value to the start by more than two
 standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height, a normal map) fitted beside other
-maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the analysis
-sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss. Last,
-where a material's metallic and base colour are both fitted, each region's other explanation (a metal for a
+maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the
+analysis sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss.
+Last, where a material's metallic and base colour are both fitted, each region's other explanation (a metal for a
 dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
 """
 from __future__ import annotations
@@ -193,9 +192,9 @@ def at_range_end(answer, sigma, lo: float, hi: float) -> np.ndarray | None:
     held there (no degree of freedom), and the renders judge it like any other."""
     answer = np.asarray(answer, np.float64)
     sigma = np.broadcast_to(np.asarray(sigma, np.float64), answer.shape)
-    near_lo, near_hi = answer - lo <= END_SIGMAS * sigma, hi - answer <= END_SIGMAS * sigma
-    lower_is_nearer = answer - lo <= hi - answer  # should a wide sigma reach both ends
-    snapped = np.where(near_lo & (lower_is_nearer | ~near_hi), lo, np.where(near_hi, hi, answer))
+    # The nearer end: a value within reach of the farther one is within reach of it too.
+    end = np.where(answer - lo <= hi - answer, lo, hi)
+    snapped = np.where(np.abs(answer - end) <= END_SIGMAS * sigma, end, answer)
     if np.array_equal(snapped, answer):
         return None
     return snapped
