@@ -350,6 +350,14 @@ def write_results(results: Path, data: dict, records: dict):
 
 def write_chart(results: Path, data: dict):
     """``corpus.png`` from a run's record (``data`` as in corpus.json)."""
+    method = beyond_defaults(data.get("method_options"))
+    title = ("every case with the method's defaults" if not method else
+             "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
+    chart(data["cases"], results / "corpus.png", chart_note(data), title)
+
+
+def chart_note(data: dict) -> str:
+    """The chart's subtitle: the budget or step counts, the machine, and where the tutorial loop's figures come from."""
     note = f"{data['seconds_per_case']:g} s per case and method, {data['machine']}"
     cases = [rec for rec in data["cases"].values() if "params" in rec]
     commands = [rec.get("command") or data["command"] for rec in cases] or [data["command"]]
@@ -359,15 +367,18 @@ def write_chart(results: Path, data: dict):
     if cases and all(rec.get("baseline", {}).get("steps") is None for rec in cases):
         note += "; the tutorial loop not run"
     elif data.get("tutorial_from"):
-        note += f"\nthe tutorial loop at {data['seconds_per_case']:g} s from {Path(data['tutorial_from']['file']).name}"
+        # Each row's loop comes from the record it names (``baseline.source``), or from the row's own run.
+        sources = list(dict.fromkeys(Path(rec["baseline"]["source"]).name for rec in cases
+                                     if rec.get("baseline", {}).get("source")))
+        if any(rec.get("baseline", {}).get("steps") is not None and not rec["baseline"].get("source")
+               for rec in cases):
+            sources.append("the cases' own runs")
+        note += f"\nthe tutorial loop at {data['seconds_per_case']:g} s from {', '.join(sources)}"
     for option, what in (data.get("unaffected") or {}).items():
         if what.get("cases"):
             note += (f"\n{len(what['cases'])} cases from runs of another fit.{option}, which cannot change them "
                      f"({what['why']})")
-    method = beyond_defaults(data.get("method_options"))
-    title = ("every case with the method's defaults" if not method else
-             "every case with the defaults but " + ", ".join(f"fit.{k} = {v}" for k, v in method.items()))
-    chart(data["cases"], results / "corpus.png", note, title)
+    return note
 
 
 #: Fit-table fields that are the case's (what it fits, from where, within which ranges) or the budget's: a method's

@@ -139,6 +139,11 @@ def test_a_variant_run_without_the_tutorial_loop_takes_its_figures_from_the_defa
     assert merged["tutorial_from"]["file"].endswith("loop.json")
     runner.write_chart(tmp_path, merged)
     assert (tmp_path / "corpus.png").stat().st_size > 0
+    assert runner.chart_note(merged).endswith("the tutorial loop at 120 s from loop.json")
+    # A row that ran the loop itself, or took it from another record, is said so in the chart's subtitle.
+    own = dict(merged, cases=dict(merged["cases"], atlas=dict(dark, baseline={"steps": 800, "seconds": 120.0}),
+                                  duck=dict(dark, baseline={"steps": 700, "seconds": 120.0, "source": "x/duck.json"})))
+    assert runner.chart_note(own).endswith("from loop.json, duck.json, the cases' own runs"), runner.chart_note(own)
     # A case the loop's run lacks, or another budget, is named; nothing is made up.
     missing = json.loads((tmp_path / "v.json").read_text())
     missing["cases"]["waterbottle_sky"] = missing["cases"]["dark"]
