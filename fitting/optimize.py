@@ -64,6 +64,7 @@ from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, wri
                       write_side_by_side, write_truth_and_error, write_uncertainty)
 from .problem import Problem
 from .regions import partitions
+from .polish import polish_constants
 from .release import choose_released
 from .resample import level_for
 from .select import select_models
@@ -86,6 +87,9 @@ MEDIAN_WINDOW = 25
 #: The judge's samples per pixel after the last step (the release's choice, the model selection and the refit):
 #: ``JUDGE_SPP_FACTOR`` times a step's, at least ``JUDGE_MIN_SPP``.
 JUDGE_MIN_SPP, JUDGE_SPP_FACTOR = 16, 4
+#: After the last step, the fitted constants take judged Gauss-Newton steps before the analysis (fitting/polish.py);
+#: False: the analysis starts from the optimiser's answers, as before (read at each analysis).
+POLISH = True
 #: The report's warning for a fit run with ``fit.analysis = false``: its maps carry no sigma and no model choice.
 ANALYSIS_OFF = ("analysis off (fit.analysis = false): the maps are the optimiser's estimates, with no uncertainty "
                 "and no model chosen; run again with --resume and fit.analysis = true to analyse them")
@@ -163,6 +167,8 @@ class FitRun:
         #: on with the decay on the very views and seeds of the released one; and the views' choice between the
         #: two branches' maps, by parameter name (filled by ``analyse``).
         self.decayed, self.release = None, {}
+        #: {name: record}: the Gauss-Newton polish of each fitted constant after the last step (fitting/polish.py)
+        self.polish = {}
 
     # -------------------------------------------------------------- start / restore
     def start(self):
@@ -244,13 +250,17 @@ class FitRun:
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
         estimates = self.released_estimates()
+        step_variance = {}
+        if POLISH:  # read here, so that a reanalysis can turn it off
+            polished = polish_constants(self.problem, estimates, self.judge_spp, self.settings.seed)
+            estimates, step_variance, self.polish = polished.answers, polished.step_variance, polished.record
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         # The regions each map's simpler models are built on: the curvature of each moved as one is measured with
         # the texels' (for a region model's distance from the optimum, ``_with_region_distance``).
         offered = {fp.key: partitions(self.problem, fp, estimates) for fp in self.problem.fitted
                    if fp.kind == "map" and not fp.offset_invariant}
         found = texel_uncertainty(self.problem, estimates, spp=self.settings.spp, seed=self.settings.seed,
-                                  spread=spread, partitions=offered)
+                                  spread=spread, partitions=offered, step_variance=step_variance)
         judge_spp = self.judge_spp
         chosen, selection, sigmas, terms = select_models(
             self.problem, estimates, found.sigma, judge_spp, found.constant_information, found.constant_sigma,
@@ -501,6 +511,8 @@ class FitRun:
                     entry["texel_coupling_factor"] = self.texel_coupling[fp.key]
                 if fp.name in self.release:
                     entry["release"] = dict(self.release[fp.name], at_step=state.released_at)
+                if fp.name in self.polish:
+                    entry["polish"] = self.polish[fp.name]
                 warning = warning_for(fp, entry)
                 if warning:
                     warnings.append(warning)

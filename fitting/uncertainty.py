@@ -601,13 +601,15 @@ def texel_coupling(own: float, prior: float, cross: list, posterior: dict) -> fl
 
 
 def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, seed: int = 0,
-                      spread: dict | None = None, partitions: dict | None = None) -> Uncertainty:
+                      spread: dict | None = None, partitions: dict | None = None,
+                      step_variance: dict | None = None) -> Uncertainty:
     """Sigma of every fitted texel around ``answers`` {key: physical array}; see the module docstring.
 
     ``spread`` {key: array}: the optimiser's iterates' standard deviation around the answer (their average);
     the average itself still wanders by ``AVERAGE_WANDER`` of it, which is added to the statistical spread.
     ``partitions`` {key: [fitting.regions.Partition]}: the regions a map's simpler models will be built on, whose
-    curvature as wholes is measured too (``Uncertainty.region_curvature``)."""
+    curvature as wholes is measured too (``Uncertainty.region_curvature``). ``step_variance`` {key: (C,)}: what the
+    noise of a Gauss-Newton polish's last step left in a constant (``fitting.polish``), added to its distance."""
     import time
 
     t0 = time.perf_counter()
@@ -793,6 +795,8 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
             factor_c = heteroscedastic_factor(weighted_c[fp.key], jtj_c, noise)
         step2_c = square_of_independent(gradient_c[fp.key]) / np.maximum(jtj_c, 1e-30) ** 2
+        if step_variance and fp.key in step_variance:  # the polish's own step is as noisy as its residual renders
+            step2_c = step2_c + np.asarray(step_variance[fp.key], np.float64).ravel()[: fp.channels]
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
             wander_c = (AVERAGE_WANDER * np.asarray(spread[fp.key], np.float64).ravel()[: fp.channels]) ** 2
