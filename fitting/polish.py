@@ -18,11 +18,10 @@ where the loss is no larger, else half of it, else nothing. Up to ``POLISH_STEPS
 
 What the step's own noise leaves: the two halves of ``J^T r`` (each tangent render with its residual) differ by
 noise only, so their difference over tiles of pixels estimates the covariance of their mean, which the step
-carries as ``H^-1 (that) H^-1``; its diagonal, and the square of the share of the last step the judge did not
-take (the gradient points there, the renders disagree: either may be right), go into the constant's sigma as a
-distance from the optimum (``Polish.step_variance``, ``fitting.uncertainty.texel_uncertainty``). A map is not polished (its normal matrix
-would have a row per texel); nor is anything where Dr.Jit refuses a forward-mode render (``ForwardModeRefused``:
-the record says so).
+carries as ``H^-1 (that) H^-1``; the last step's diagonal goes into the constant's sigma as a distance from the
+optimum (``Polish.step_variance``, ``fitting.uncertainty.texel_uncertainty``). A map is not
+polished (its normal matrix would have a row per texel); nor is anything where Dr.Jit refuses a forward-mode
+render (``ForwardModeRefused``: the record says so).
 """
 from __future__ import annotations
 
@@ -47,9 +46,9 @@ TANGENT_SPP_FACTOR = 4
 
 @dataclass
 class Polish:
-    """What the polish did: the answers it leaves and, per polished key, the variance its last step leaves in each
-    channel (physical units squared: its noise and the share not taken), and the report's record per parameter name
-    (``distance_sigma`` its square root)."""
+    """What the polish did: the answers it leaves and, per polished key, the variance its last step's noise leaves in
+    each channel (physical units squared), and the report's record per parameter name (``distance_sigma`` its square
+    root)."""
 
     answers: dict
     step_variance: dict = field(default_factory=dict)
@@ -66,10 +65,12 @@ def bounded_step(normal: np.ndarray, gradient: np.ndarray, values: np.ndarray, l
     """The Gauss-Newton step ``-normal^-1 gradient`` from ``values`` inside [lo, hi] (each of shape (D,)): a
     channel the step would take past an end is put on that end and held there, and the others solve again with
     its move given, until none leaves its range. None where the normal matrix is not positive definite on the
-    channels left free (its estimate is noise there: no step is better than a wild one)."""
+    channels left free (its estimate is noise there: no step is better than a wild one) or anything is not finite."""
     normal = 0.5 * (np.asarray(normal, np.float64) + np.asarray(normal, np.float64).T)
     gradient = np.asarray(gradient, np.float64)
     values = np.asarray(values, np.float64)
+    if not (np.all(np.isfinite(normal)) and np.all(np.isfinite(gradient))):  # a render that was not finite
+        return None
     step = np.zeros_like(values)
     held = np.zeros(values.shape, bool)
     for _ in range(values.size):
@@ -172,25 +173,26 @@ def polish_constants(problem, answers: dict, spp: int, seed: int = 0, steps: int
             refused = str(error)
             break
         step = bounded_step(normal, gradient, _channels_of(current, keys), lo, hi)
-        if step is None:
+        if step is None or not np.any(step):  # no step, or every channel held on the end it already lies on
             break
         inverse = np.linalg.inv(0.5 * (normal + normal.T))
         noise = np.maximum(np.diag(inverse @ covariance @ inverse), 0.0)
-        kept = 0.0
+        kept = False
         for scale in (1.0, 0.5):
             trial = _with_step(current, keys, scale * step)
             squared = judge.residuals(trial)
             loss = judge.loss(squared, dof)
             if loss <= best_loss:
                 last_error = judge.standard_error(squared, best)
-                current, best, best_loss, kept = trial, squared, loss, scale
+                current, best, best_loss, kept = trial, squared, loss, True
                 break
-        # What the step leaves: its own noise, and the share of it the renders did not take (the gradient says the
-        # optimum lies there, the judge's renders do not agree: either may be right).
-        variance = noise + ((1.0 - kept) * step) ** 2
         if not kept:
             break
         taken += 1
+        # What the step leaves: its own noise. (Not the share the judge refused as well: one estimate of a step can be
+        # far off its mean where a few tiles estimate its noise, and counted, those made a constant's sigma three
+        # times its error over six seeds; docs/fitting.md, "A Gauss-Newton polish of the constants".)
+        variance = noise
     out = Polish(current)
     start = 0
     for fp in keys:

@@ -28,11 +28,12 @@ def test_a_channel_past_its_end_is_held_there_and_the_others_solve_given_its_mov
     assert 0.0 <= values[1] + step[1] <= 1.0
 
 
-def test_no_step_where_the_normal_matrix_is_noise():
+def test_no_step_where_the_normal_matrix_is_noise_or_a_render_was_not_finite():
     # An estimate of J^T J from noisy products can come out indefinite: no step then, rather than a wild one.
     normal = np.array([[1.0, 2.0], [2.0, 1.0]])
     assert bounded_step(normal, np.array([0.1, 0.1]), np.full(2, 0.5), np.zeros(2), np.ones(2)) is None
     assert bounded_step(np.array([[-1.0]]), np.array([0.1]), np.array([0.5]), np.zeros(1), np.ones(1)) is None
+    assert bounded_step(np.array([[1.0]]), np.array([np.nan]), np.array([0.5]), np.zeros(1), np.ones(1)) is None
 
 
 def test_a_short_fit_of_two_constants_that_trade_is_polished_to_within_its_sigma(tmp_path, monkeypatch):

@@ -6,7 +6,7 @@ import pytest
 import materials  # noqa: F401
 
 from fit_fixtures import make_config, sphere_scene
-from fitting import config_from_dict, fit, select
+from fitting import config_from_dict, fit, optimize, select
 from fitting.params import surface_of
 from fitting.problem import Problem
 from fitting.resample import resize
@@ -117,9 +117,12 @@ def test_a_value_within_two_sigma_of_its_ranges_end_is_offered_on_the_end():
     assert select.at_range_end(np.array([1.0]), np.array([0.01]), 0.0, 1.0) is None, "already on it (a clamp)"
 
 
-def test_a_constant_on_its_ranges_end_is_judged_by_the_renders_and_kept_exactly_there():
+def test_a_constant_on_its_ranges_end_is_judged_by_the_renders_and_kept_exactly_there(monkeypatch):
     """A gold sphere's metallic is 1, which the sigmoid that keeps a fitted value inside its range only approaches:
-    the value on the end is a candidate of its own, and the renders prefer it to the fitted 0.99 or so."""
+    the value on the end is a candidate of its own, and the renders prefer it to the fitted 0.98 or so. (The
+    Gauss-Newton polish before the selection puts this one on the end itself: off here, so that the candidate is
+    what brings it there.)"""
+    monkeypatch.setattr(optimize, "POLISH", False)
     result = fit(make_config(sphere_scene(0.3), ["metallic"], res=24, views=4, iterations=150, spp=4))
     p = result.report["params"]["metallic"]
     end = f"constant: {select.AT_END}"
