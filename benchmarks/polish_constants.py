@@ -9,6 +9,11 @@ JSON record.
     python benchmarks/polish_constants.py --steps 60,150,400 --seeds 1,2,4,5 --out /tmp/polish --results DIR
 
 A folder of ``--out`` that already holds a finished fit of the same config is analysed again, not refitted.
+
+    python benchmarks/polish_constants.py --step-noise 60:5 --out /tmp/polish --results DIR
+
+instead measures the noise of one Gauss-Newton step from that fit's answer: six estimates at each pair of samples per
+pixel (tangents, residual), their spread beside the spread the step's covariance predicts (``polish_step_noise.json``).
 """
 from __future__ import annotations
 
@@ -60,6 +65,40 @@ def analysed(folder: Path, steps: int, seed: int) -> dict:
     return out
 
 
+def step_noise(folder: Path, steps: int, seed: int, repeats: int = 6) -> list:
+    """[{tangent_spp, residual_spp, mean, spread, predicted}]: ``repeats`` estimates of the first Gauss-Newton step
+    from the answer of the fit in ``folder`` (fitted first if it holds none), per channel."""
+    from fitting import FitError, fit, open_fit
+    from fitting.polish import normal_equations, polished_keys
+
+    try:
+        run = open_fit(config(steps, seed), folder)
+    except FitError:
+        fit(config(steps, seed), folder, overwrite=True)
+        run = open_fit(config(steps, seed), folder)
+    answers = {key: np.asarray(value, np.float64) for key, value in run.answers().items()}
+    keys = polished_keys(run.problem)
+    rows = []
+    for tangent_spp, residual_spp in ((16, 32), (16, 128), (64, 32), (64, 128)):
+        found, predicted = [], []
+        for r in range(repeats):
+            normal, gradient, covariance = normal_equations(run.problem, answers, keys, tangent_spp, residual_spp,
+                                                            1000 * r + 17)
+            inverse = np.linalg.inv(normal)
+            found.append(-inverse @ gradient)
+            predicted.append(np.sqrt(np.diag(inverse @ covariance @ inverse)))
+        found = np.array(found)
+        rows.append({"tangent_spp": tangent_spp, "residual_spp": residual_spp, "channels": [fp.name for fp in keys],
+                     "mean": found.mean(axis=0).tolist(), "spread": found.std(axis=0, ddof=1).tolist(),
+                     "predicted": np.mean(predicted, axis=0).tolist()})
+        print(f"tangents {tangent_spp:3d} spp, residual {residual_spp:3d} spp:  step "
+              + ", ".join(f"{n} {m:+.4f} spread {sp:.4f} predicted {pr:.4f}"
+                          for n, m, sp, pr in zip(rows[-1]["channels"], *(rows[-1][k] for k in
+                                                                         ("mean", "spread", "predicted")))),
+              flush=True)
+    return rows
+
+
 def summary(fits: list) -> dict:
     found = {}
     for way in ("off", "on"):
@@ -78,9 +117,23 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", default="1,2,4,5")
     parser.add_argument("--out", type=Path, default=Path("polish_fits"))
     parser.add_argument("--results", type=Path, default=Path("."))
+    parser.add_argument("--step-noise", metavar="STEPS:SEED", help="measure one step's noise from that fit instead")
     args = parser.parse_args(argv)
-    fits = []
+    import mitsuba as mi
+
+    machine = f"{platform.machine()}, {__import__('os').cpu_count()}-core CPU, {mi.variant()}"
+    args.results.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if args.step_noise:
+        steps, seed = (int(x) for x in args.step_noise.split(":"))
+        rows = step_noise(args.out / f"gold_{steps}_{seed}", steps, seed)
+        path = args.results / "polish_step_noise.json"
+        path.write_text(json.dumps({"benchmark": "polish_constants --step-noise", "command": " ".join(sys.argv),
+                                    "machine": machine, "seconds": time.perf_counter() - t0, "fit_steps": steps,
+                                    "seed": seed, "rows": rows}, indent=2))
+        print(f"\nwrote {path}")
+        return 0
+    fits = []
     for steps in (int(s) for s in args.steps.split(",")):
         for seed in (int(s) for s in args.seeds.split(",")):
             found = analysed(args.out / f"gold_{steps}_{seed}", steps, seed)
@@ -94,12 +147,8 @@ def main(argv=None) -> int:
     for row, figures in table.items():
         print(f"{row:14s} RMSE {figures['rmse']:.4f}  within 2 sigma {figures['within_two_sigma']} of {figures['fits']}"
               f"  median sigma {figures['sigma_median']:.4f}")
-    import mitsuba as mi
-
-    record = {"benchmark": "polish_constants", "command": " ".join(sys.argv),
-              "machine": f"{platform.machine()}, {__import__('os').cpu_count()}-core CPU, {mi.variant()}",
+    record = {"benchmark": "polish_constants", "command": " ".join(sys.argv), "machine": machine,
               "seconds": time.perf_counter() - t0, "truth": TRUTH, "summary": table, "fits": fits}
-    args.results.mkdir(parents=True, exist_ok=True)
     path = args.results / "polish_constants.json"
     path.write_text(json.dumps(record, indent=2))
     print(f"\nwrote {path}")

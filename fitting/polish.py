@@ -35,12 +35,12 @@ from .forward import ForwardModeRefused
 from .select import TILE, HeldOutJudge, degrees_of_freedom
 from .uncertainty import _leaves, _tangent_pair, tile_sums
 
-#: Gauss-Newton steps at most (each judged; measured: from 60 to 400 Adam steps on the gold sphere, the second step
-#: still moved the answer by about its sigma, the third by a fraction of it).
+#: Gauss-Newton steps at most, each judged (on fifteen gold-sphere fits of 60 to 400 Adam steps the judge took 0 to 3,
+#: all three on three of them: ``benchmarks/polish_constants.py``).
 POLISH_STEPS = 3
 #: The tangent images have this many times the judge's samples per pixel (the residual's renders have the judge's):
 #: their noise times the residual is most of the step's noise (measured on the gold sphere at 60 steps, six seeds of
-#: one step: its spread 0.030 / 0.019 at 1x, 0.015 / 0.008 at 4x; the residual's samples x4 changed it by under 10 %).
+#: one step: its spread 0.030 / 0.019 at 1x, 0.015 / 0.008 at 4x; the residual's samples x4 changed it by 10 % or less).
 TANGENT_SPP_FACTOR = 4
 
 
@@ -91,7 +91,7 @@ def bounded_step(normal: np.ndarray, gradient: np.ndarray, values: np.ndarray, l
     return step
 
 
-def _direction(leaf, channel: int, channels: int):
+def _direction(leaf, channel: int):
     """Channel ``channel`` of a constant's leaf moved by one (every texel of a 2 x 2 map at once)."""
     if isinstance(leaf, mi.TensorXf):
         direction = np.zeros(tuple(leaf.shape), np.float32)
@@ -117,7 +117,7 @@ def normal_equations(problem, answers: dict, keys: list, tangent_spp: int, resid
         pairs = []
         for fp in keys:
             for c in range(fp.channels):
-                pair = _tangent_pair(problem, leaves, fp, _direction(leaves[fp.key], c, fp.channels), sensor,
+                pair = _tangent_pair(problem, leaves, fp, _direction(leaves[fp.key], c), sensor,
                                      tangent_spp, seed + 500_000 + 1009 * v + 10 * len(pairs))
                 pairs.append([np.asarray(t, np.float64)[..., :3] for t in pair])
         first = np.stack([p[0] for p in pairs])  # (D, H, W, 3)
