@@ -54,6 +54,8 @@ from .uncertainty import tile_sums
 
 #: Pixels per side of the tiles whose sums give the standard error of a difference (``HeldOutJudge``).
 TILE = 8
+#: The seed offset of an unbiased judge's second render of each view (``HeldOutJudge(unbiased=True)``).
+UNBIASED_SEEDS = 50_000
 #: A parameter whose single value's sigma is at least this share of the prior's spread has no evidence in the
 #: views (they add less than half the information the range itself gives): it is held at its start.
 NO_EVIDENCE = 0.7
@@ -112,8 +114,9 @@ class HeldOutJudge:
     of a two-stripe roughness preferred a constant, whose error was then above the start's); fitted views alone
     reward a map for explaining their noise, which the penalty takes back."""
 
-    def __init__(self, problem, spp: int, seed: int = 5309):
+    def __init__(self, problem, spp: int, seed: int = 5309, unbiased: bool = False):
         self.problem = problem
+        self.unbiased = unbiased
         self.views = [(s, t, False) for s, t in zip(problem.sensors, problem.targets)] + \
                      [(s, t, True) for s, t in zip(problem.held_sensors, problem.held_targets)]
         self.spp, self.seed = spp, seed
@@ -125,12 +128,22 @@ class HeldOutJudge:
         return f"{len(self.views) - held} fitted views (penalised per degree of freedom) and {held} held-out views"
 
     def residuals(self, answers: dict) -> list:
-        """Squared residual images (H, W, 3), one per view, in the order of ``self.views``."""
+        """Squared residual images (H, W, 3), one per view, in the order of ``self.views``. ``unbiased``: the
+        product of two independent renders' residuals instead, whose mean is the squared error of the render's
+        expectation: a squared residual also holds the render's own variance, which changes with the parameters,
+        so that even at common random numbers a difference counts it (measured: the Duck's roughness at 0.964
+        against 0.988 judged 1.7e-6 worse at 32 spp and 3.6e-7 at 128, a difference that falls as 1 / spp; the
+        product at 32 spp: 8.5e-7 better; ``benchmarks/judge_bias.py``)."""
         self.problem.put_physical(answers)
         out = []
         for i, (sensor, target, _) in enumerate(self.views):
-            image = self.problem.render(sensor, self.spp, self.seed + 101 * i)[..., :3]
-            out.append((image - np.asarray(target)[..., :3]) ** 2)
+            target = np.asarray(target)[..., :3]
+            residual = self.problem.render(sensor, self.spp, self.seed + 101 * i)[..., :3] - target
+            if self.unbiased:
+                other = self.problem.render(sensor, self.spp, self.seed + 101 * i + UNBIASED_SEEDS)[..., :3] - target
+                out.append(residual * other)
+            else:
+                out.append(residual * residual)
         return out
 
     def loss(self, squared: list, dof: int) -> float:

@@ -6,6 +6,8 @@ import materials  # noqa: F401
 from fit_fixtures import make_config, map_config, sphere_scene
 from fitting import fit, open_fit, optimize
 from fitting.polish import bounded_step
+from fitting.problem import Problem
+from fitting.select import HeldOutJudge
 
 
 def test_the_step_solves_the_normal_equations_inside_the_range():
@@ -64,3 +66,16 @@ def test_a_short_fit_of_two_constants_that_trade_is_polished_to_within_its_sigma
 def test_a_map_is_not_polished():
     result = fit(map_config(iterations=6))
     assert "polish" not in result.report["params"]["roughness"]
+
+
+def test_the_unbiased_judge_leaves_out_the_renders_own_variance():
+    """A squared residual holds the render's variance, which falls as 1 / spp; the product of two independent renders'
+    residuals does not: its loss at the truth barely moves from 4 to 32 samples a pixel, the squared one's does."""
+    problem = Problem.build(make_config(sphere_scene(0.3), ["metallic", "roughness"], res=24, views=4))
+    truth = {fp.key: np.asarray(fp.truth, np.float64).reshape(np.shape(problem.start_value(fp)))
+             for fp in problem.fitted}
+    loss = {(unbiased, spp): (lambda j: j.loss(j.residuals(truth), 0))(HeldOutJudge(problem, spp, unbiased=unbiased))
+            for unbiased in (False, True) for spp in (4, 32)}
+    biased_drop = loss[False, 4] - loss[False, 32]
+    assert biased_drop > 0.2 * loss[False, 32], loss
+    assert abs(loss[True, 4] - loss[True, 32]) < 0.2 * biased_drop, loss
