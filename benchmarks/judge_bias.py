@@ -16,8 +16,6 @@ fitted constants by name, the others keep the fit's answers.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 from pathlib import Path
 
@@ -28,6 +26,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 import numpy as np  # noqa: E402
+
+from records import machine, write_record  # noqa: E402
 
 
 def parse_answer(text: str) -> dict:
@@ -85,15 +85,8 @@ def main(argv=None) -> int:
                 kind = "product of two renders" if unbiased else "squared residual"
                 print(f"{kind:22s} {spp:4d} spp  {text}  minus  {answers[0][0]}:  {row['difference']:+.3e}"
                       f"  (standard error {row['standard_error']:.1e})", flush=True)
-    import mitsuba as mi
-
-    record = {"benchmark": "judge_bias", "command": " ".join(sys.argv),
-              "machine": f"{platform.machine()}, {__import__('os').cpu_count()}-core CPU, {mi.variant()}",
-              "case": args.case, "rows": rows}
-    args.results.mkdir(parents=True, exist_ok=True)
-    path = args.results / "judge_bias.json"
-    path.write_text(json.dumps(record, indent=2))
-    print(f"\nwrote {path}")
+    write_record(args.results, "judge_bias.json", {"benchmark": "judge_bias", "command": " ".join(sys.argv),
+                                                   "machine": machine(), "case": args.case, "rows": rows})
     return 0
 
 

@@ -18,19 +18,20 @@ pixel (tangents, residual), their spread beside the spread the step's covariance
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "tests" / "fitting"))
 
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 import numpy as np  # noqa: E402
+
+from records import machine, write_record  # noqa: E402
 
 TRUTH = {"metallic": 1.0, "roughness": 0.3}
 
@@ -119,19 +120,13 @@ def main(argv=None) -> int:
     parser.add_argument("--results", type=Path, default=Path("."))
     parser.add_argument("--step-noise", metavar="STEPS:SEED", help="measure one step's noise from that fit instead")
     args = parser.parse_args(argv)
-    import mitsuba as mi
-
-    machine = f"{platform.machine()}, {__import__('os').cpu_count()}-core CPU, {mi.variant()}"
-    args.results.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if args.step_noise:
         steps, seed = (int(x) for x in args.step_noise.split(":"))
         rows = step_noise(args.out / f"gold_{steps}_{seed}", steps, seed)
-        path = args.results / "polish_step_noise.json"
-        path.write_text(json.dumps({"benchmark": "polish_constants --step-noise", "command": " ".join(sys.argv),
-                                    "machine": machine, "seconds": time.perf_counter() - t0, "fit_steps": steps,
-                                    "seed": seed, "rows": rows}, indent=2))
-        print(f"\nwrote {path}")
+        write_record(args.results, "polish_step_noise.json", {
+            "benchmark": "polish_constants --step-noise", "command": " ".join(sys.argv), "machine": machine(),
+            "seconds": time.perf_counter() - t0, "fit_steps": steps, "seed": seed, "rows": rows})
         return 0
     fits = []
     for steps in (int(s) for s in args.steps.split(",")):
@@ -147,11 +142,9 @@ def main(argv=None) -> int:
     for row, figures in table.items():
         print(f"{row:14s} RMSE {figures['rmse']:.4f}  within 2 sigma {figures['within_two_sigma']} of {figures['fits']}"
               f"  median sigma {figures['sigma_median']:.4f}")
-    record = {"benchmark": "polish_constants", "command": " ".join(sys.argv), "machine": machine,
-              "seconds": time.perf_counter() - t0, "truth": TRUTH, "summary": table, "fits": fits}
-    path = args.results / "polish_constants.json"
-    path.write_text(json.dumps(record, indent=2))
-    print(f"\nwrote {path}")
+    write_record(args.results, "polish_constants.json", {
+        "benchmark": "polish_constants", "command": " ".join(sys.argv), "machine": machine(),
+        "seconds": time.perf_counter() - t0, "truth": TRUTH, "summary": table, "fits": fits})
     return 0
 
 
