@@ -62,9 +62,9 @@ from .latents import Latents
 from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
                       write_side_by_side, write_truth_and_error, write_uncertainty)
+from .polish import polish_constants
 from .problem import Problem
 from .regions import partitions
-from .polish import polish_constants
 from .release import choose_released
 from .resample import level_for
 from .select import select_models

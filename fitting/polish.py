@@ -32,7 +32,7 @@ import numpy as np
 import mitsuba as mi
 
 from .forward import ForwardModeRefused
-from .select import TILE, HeldOutJudge, degrees_of_freedom
+from .select import TILE, HeldOutJudge, fitted_degrees_of_freedom
 from .uncertainty import _leaves, _tangent_pair, tile_sums
 
 #: Gauss-Newton steps at most, each judged (on fifteen gold-sphere fits of 60 to 400 Adam steps the judge took 0 to 3,
@@ -157,8 +157,7 @@ def polish_constants(problem, answers: dict, spp: int, seed: int = 0, steps: int
     if not keys or steps <= 0:
         return Polish(dict(answers))
     judge = HeldOutJudge(problem, spp, seed=seed + 7919)
-    dof = sum(degrees_of_freedom(np.asarray(answers[fp.key]), "map" if fp.kind == "map" else "constant")
-              for fp in problem.fitted)
+    dof = fitted_degrees_of_freedom(problem, answers)
     lo = np.concatenate([np.full(fp.channels, fp.mapping.lo, np.float64) for fp in keys])
     hi = np.concatenate([np.full(fp.channels, fp.mapping.hi, np.float64) for fp in keys])
     current = dict(answers)

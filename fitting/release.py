@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .select import OVERRULE_MARGIN, HeldOutJudge, degrees_of_freedom
+from .select import OVERRULE_MARGIN, HeldOutJudge, fitted_degrees_of_freedom
 
 #: The released version of a map replaces its decayed one where its loss is lower by this share of the loss (and
 #: by two standard errors): the margin by which the views overrule a parameter's start (``select.OVERRULE_MARGIN``),
@@ -50,8 +50,7 @@ def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[d
     judge = HeldOutJudge(problem, spp)
     chosen = dict(released, **{key: value for key, value in decayed.items() if key in released})
     # Either version of a map has the same texels: one charge for the degrees of freedom serves every trial.
-    dof = sum(degrees_of_freedom(np.asarray(chosen[fp.key]), "map" if fp.kind == "map" else "constant")
-              for fp in problem.fitted if fp.key in chosen)
+    dof = fitted_degrees_of_freedom(problem, chosen)
     best = judge.residuals(chosen)
     best_loss = judge.loss(best, dof)
     record = {}

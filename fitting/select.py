@@ -174,6 +174,13 @@ def degrees_of_freedom(answer: np.ndarray, model: str, regions: int = 0) -> int:
             "constant": channels}.get(model, 0)
 
 
+def fitted_degrees_of_freedom(problem, answers: dict) -> int:
+    """The degrees of freedom of ``answers`` {key: physical} as fitted: every texel of a map, one value per channel of
+    a constant (the charge of a judge's trials that keep each parameter's model, ``HeldOutJudge.loss``)."""
+    return sum(degrees_of_freedom(np.asarray(answers[fp.key]), "map" if fp.kind == "map" else "constant")
+               for fp in problem.fitted if fp.key in answers)
+
+
 #: Candidates from the most to the fewest degrees of freedom: on equal losses the simpler one wins.
 ORDER = ("map", "shared", "regions", "constant", "held")
 
@@ -523,7 +530,8 @@ def fill_unseen(fp, pick: Candidate, options: list):
     return replace(pick, answer=answer, sigma=sigma), shared.detail
 
 
-__all__ = ["select_models", "widen_for_ambiguity", "at_range_end", "END_SIGMAS", "AT_END", "with_ambiguity",
+__all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
+           "AT_END", "with_ambiguity",
            "Comparison", "TOLD_APART",
            "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners",
            "Candidate", "candidates_for", "ORDER"]

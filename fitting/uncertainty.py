@@ -795,7 +795,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
             factor_c = heteroscedastic_factor(weighted_c[fp.key], jtj_c, noise)
         step2_c = square_of_independent(gradient_c[fp.key]) / np.maximum(jtj_c, 1e-30) ** 2
-        if step_variance and fp.key in step_variance:  # the polish's own step is as noisy as its residual renders
+        if step_variance and fp.key in step_variance:  # the polish's last step: its tangents' and residuals' noise
             step2_c = step2_c + np.asarray(step_variance[fp.key], np.float64).ravel()[: fp.channels]
         wander_c = 0.0
         if fp.kind == "constant" and spread and spread.get(fp.key) is not None:
