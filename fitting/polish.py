@@ -33,7 +33,7 @@ import mitsuba as mi
 
 from .forward import ForwardModeRefused
 from .select import TILE, HeldOutJudge, fitted_degrees_of_freedom
-from .uncertainty import _leaves, _tangent_pair, tile_sums
+from .uncertainty import _leaves, _tangent_pair, tile_sums, whole_direction
 
 #: Gauss-Newton steps at most, each judged (on fifteen gold-sphere fits of 60 to 400 Adam steps the judge took 0 to 3,
 #: all three on three of them: ``benchmarks/polish_constants.py``).
@@ -91,17 +91,6 @@ def bounded_step(normal: np.ndarray, gradient: np.ndarray, values: np.ndarray, l
     return step
 
 
-def _direction(leaf, channel: int):
-    """Channel ``channel`` of a constant's leaf moved by one (every texel of a 2 x 2 map at once)."""
-    if isinstance(leaf, mi.TensorXf):
-        direction = np.zeros(tuple(leaf.shape), np.float32)
-        direction[..., channel] = 1.0
-        return mi.TensorXf(direction)
-    if isinstance(leaf, mi.Color3f):
-        return mi.Color3f(*[1.0 if i == channel else 0.0 for i in range(3)])
-    return mi.Float(1.0)
-
-
 def normal_equations(problem, answers: dict, keys: list, tangent_spp: int, residual_spp: int,
                      seed: int) -> tuple:
     """(normal (D, D), gradient (D,), gradient covariance (D, D)) of half the fitted views' squared residual in the
@@ -117,7 +106,7 @@ def normal_equations(problem, answers: dict, keys: list, tangent_spp: int, resid
         pairs = []
         for fp in keys:
             for c in range(fp.channels):
-                pair = _tangent_pair(problem, leaves, fp, _direction(leaves[fp.key], c), sensor,
+                pair = _tangent_pair(problem, leaves, fp, whole_direction(leaves[fp.key], c), sensor,
                                      tangent_spp, seed + 500_000 + 1009 * v + 10 * len(pairs))
                 pairs.append([np.asarray(t, np.float64)[..., :3] for t in pair])
         first = np.stack([p[0] for p in pairs])  # (D, H, W, 3)

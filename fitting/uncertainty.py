@@ -530,6 +530,17 @@ def _relative_directions(problem, leaves, sensor, spp, view, grouped) -> dict:
     return found
 
 
+def whole_direction(leaf, channel: int):
+    """Channel ``channel`` of a parameter's leaf moved by one, every texel at once (a Dr.Jit value of its type)."""
+    if isinstance(leaf, mi.TensorXf):
+        direction = np.zeros(tuple(leaf.shape), np.float32)
+        direction[..., channel] = 1.0
+        return mi.TensorXf(direction)
+    if isinstance(leaf, mi.Color3f):
+        return mi.Color3f(*[1.0 if i == channel else 0.0 for i in range(3)])
+    return mi.Float(1.0)
+
+
 def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvature_c, gradient_c, noise_image=None,
                          weighted_c=None):
     """Forward-mode derivatives of one view for each parameter moved as a whole, channel by channel: the tangent
@@ -543,15 +554,7 @@ def _constant_directions(problem, leaves, sensor, spp, view, residuals, curvatur
     for fp in problem.fitted:
         leaf = leaves[fp.key]
         for c in range(fp.channels):
-            if isinstance(leaf, mi.TensorXf):
-                direction = np.zeros(tuple(leaf.shape), np.float32)
-                direction[..., c] = 1.0
-                tangent = mi.TensorXf(direction)
-            elif isinstance(leaf, mi.Color3f):
-                tangent = mi.Color3f(*[1.0 if i == c else 0.0 for i in range(3)])
-            else:
-                tangent = mi.Float(1.0)
-            tangents = found[fp.key, c] = _tangent_pair(problem, leaves, fp, tangent, sensor, spp,
+            tangents = found[fp.key, c] = _tangent_pair(problem, leaves, fp, whole_direction(leaf, c), sensor, spp,
                                                         70_000 + 37 * view + 5 * c)
             curvature_c[fp.key][c] += float(np.sum(tangents[0] * tangents[1]))
             if noise_image is not None:
