@@ -531,7 +531,5 @@ def fill_unseen(fp, pick: Candidate, options: list):
 
 
 __all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
-           "AT_END", "with_ambiguity",
-           "Comparison", "TOLD_APART",
-           "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners",
-           "Candidate", "candidates_for", "ORDER"]
+           "AT_END", "with_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant", "HeldOutJudge",
+           "NO_EVIDENCE", "relief_partners", "Candidate", "candidates_for", "ORDER"]

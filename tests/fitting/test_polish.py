@@ -74,8 +74,12 @@ def test_the_unbiased_judge_leaves_out_the_renders_own_variance():
     problem = Problem.build(make_config(sphere_scene(0.3), ["metallic", "roughness"], res=24, views=4))
     truth = {fp.key: np.asarray(fp.truth, np.float64).reshape(np.shape(problem.start_value(fp)))
              for fp in problem.fitted}
-    loss = {(unbiased, spp): (lambda j: j.loss(j.residuals(truth), 0))(HeldOutJudge(problem, spp, unbiased=unbiased))
-            for unbiased in (False, True) for spp in (4, 32)}
+
+    def loss_at_truth(unbiased, spp):
+        judge = HeldOutJudge(problem, spp, unbiased=unbiased)
+        return judge.loss(judge.residuals(truth), 0)
+
+    loss = {(unbiased, spp): loss_at_truth(unbiased, spp) for unbiased in (False, True) for spp in (4, 32)}
     biased_drop = loss[False, 4] - loss[False, 32]
     assert biased_drop > 0.2 * loss[False, 32], loss
     assert abs(loss[True, 4] - loss[True, 32]) < 0.2 * biased_drop, loss
