@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import select
 from .select import OVERRULE_MARGIN, HeldOutJudge, fitted_degrees_of_freedom
 
 #: The released version of a map replaces its decayed one where its loss is lower by this share of the loss (and
@@ -47,7 +48,7 @@ def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[d
     """(answers {key: physical}, record {name: {...}}): each map of ``decayed`` {key: physical} at its decayed
     version unless its ``released`` one renders better (module docstring); parameters without a decayed version
     keep their released answer. The scene is left as the last trial put it (the analysis puts its answers next)."""
-    judge = HeldOutJudge(problem, spp)
+    judge = HeldOutJudge(problem, spp, unbiased=select.UNBIASED_SELECTION)
     chosen = dict(released, **{key: value for key, value in decayed.items() if key in released})
     # Either version of a map has the same texels: one charge for the degrees of freedom serves every trial.
     dof = fitted_degrees_of_freedom(problem, chosen)

@@ -56,6 +56,9 @@ from .uncertainty import tile_sums
 TILE = 8
 #: The seed offset of an unbiased judge's second render of each view (``HeldOutJudge(unbiased=True)``).
 UNBIASED_SEEDS = 50_000
+#: Whether the model selection's judge (and the release's, ``fitting.release``) is the unbiased one (read at each
+#: selection, so that a reanalysis can compare the two on the same fits).
+UNBIASED_SELECTION = False
 #: A parameter whose single value's sigma is at least this share of the prior's spread has no evidence in the
 #: views (they add less than half the information the range itself gives): it is held at its start.
 NO_EVIDENCE = 0.7
@@ -317,7 +320,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                                       whole_variance, (terms or {}).get(fp.key), (constant_terms or {}).get(fp.key),
                                       (offered or {}).get(fp.key))
                for fp in problem.fitted}
-    judge = HeldOutJudge(problem, spp)
+    judge = HeldOutJudge(problem, spp, unbiased=UNBIASED_SELECTION)
     chosen = {fp.key: options[fp.key][0] for fp in problem.fitted}
 
     def current(choice):
