@@ -87,6 +87,9 @@ MEDIAN_WINDOW = 25
 #: The judge's samples per pixel after the last step (the release's choice, the model selection and the refit):
 #: ``JUDGE_SPP_FACTOR`` times a step's, at least ``JUDGE_MIN_SPP``.
 JUDGE_MIN_SPP, JUDGE_SPP_FACTOR = 16, 4
+#: ``report.json``'s word where a parameter's ``noise_factor`` is None (``fitting.uncertainty``).
+NOISE_FACTOR_UNMEASURED = ("the probes' estimate of its pixels' noise came out negative (their own noise outweighs "
+                           "it): not measured; its sigma takes the mean pixel's noise")
 #: After the last step, the fitted constants take judged Gauss-Newton steps before the analysis (fitting/polish.py);
 #: False: the analysis starts from the optimiser's answers, as before (read at each analysis).
 POLISH = True
@@ -250,10 +253,11 @@ class FitRun:
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
         estimates = self.released_estimates()
-        step_variance = {}
+        step_variance, polish_warning = {}, None
         if POLISH:  # read here, so that a reanalysis can turn it off
             polished = polish_constants(self.problem, estimates, self.judge_spp, self.settings.seed)
             estimates, step_variance, self.polish = polished.answers, polished.step_variance, polished.record
+            polish_warning = polished.warning
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         # The regions each map's simpler models are built on: the curvature of each moved as one is measured with
         # the texels' (for a region model's distance from the optimum, ``_with_region_distance``).
@@ -284,7 +288,7 @@ class FitRun:
                                for key, value in (found.texel_inflation or {}).items()}
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
-        self.analysis_notes = list(found.notes or [])
+        self.analysis_notes = list(found.notes or []) + ([polish_warning] if polish_warning else [])
         self.analysis_seconds = time.perf_counter() - t0
 
     def _with_region_distance(self, chosen, selection, sigmas, terms, offered, curvature) -> tuple[dict, dict]:
@@ -503,6 +507,8 @@ class FitRun:
                     entry["neighbour_correlation_median"] = self.correlation[fp.key]
                 if fp.key in self.noise_factor:
                     entry["noise_factor"] = self.noise_factor[fp.key]
+                    if entry["noise_factor"] is None:
+                        entry["noise_factor_note"] = NOISE_FACTOR_UNMEASURED
                 if fp.key in self.whole_coupling:
                     entry["whole_coupling_factor"] = self.whole_coupling[fp.key]
                 if fp.key in self.relative_coupling:

@@ -48,11 +48,12 @@ TANGENT_SPP_FACTOR = 4
 class Polish:
     """What the polish did: the answers it leaves and, per polished key, the variance its last step's noise leaves in
     each channel (physical units squared), and the report's record per parameter name (``distance_sigma`` its square
-    root)."""
+    root); ``warning``: the line for the report's warnings where the constants could not be polished."""
 
     answers: dict
     step_variance: dict = field(default_factory=dict)
     record: dict = field(default_factory=dict)
+    warning: str | None = None
 
 
 def polished_keys(problem) -> list:
@@ -196,6 +197,12 @@ def polish_constants(problem, answers: dict, spp: int, seed: int = 0, steps: int
             entry["note"] = f"{refused}: not polished"
         out.record[fp.name] = entry
         start += fp.channels
+    if refused:
+        # Said apart from the analysis's own note on the same refusal: that one names the sigma's fallback, this one
+        # that the constants are the optimiser's last values, which the polish exists to correct.
+        names = ", ".join(fp.name for fp in keys)
+        out.warning = (f"{names}: not polished after the last step ({refused}); the optimiser's last values and "
+                       "their sigma without the polish's distance")
     return out
 
 

@@ -58,3 +58,14 @@ def colour_problem():
                          max_resolution=8)
     problem = Problem.build(config)
     return problem, {fp.key: problem.start_value(fp) for fp in problem.fitted}
+
+
+def holding_gradients():
+    """Another live scene with a gradient-tracking roughness in its bitmap: what makes Dr.Jit refuse a forward-mode
+    render (``fitting.forward.ForwardModeRefused``) while it lives."""
+    from fitting.problem import Problem
+
+    other = Problem.build(make_config(sphere_scene(stripes()), ["roughness"], start_resolution=8, max_resolution=8))
+    rough = other.fitted[0]
+    other.put_physical({rough.key: np.full_like(other.start_value(rough), 0.4)}, track=[rough.key])
+    return other

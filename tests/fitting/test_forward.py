@@ -9,18 +9,9 @@ import materials  # noqa: F401
 import mitsuba as mi
 
 from fitting.forward import ForwardModeRefused, tangent_image
-from fitting.problem import Problem
 from fitting.uncertainty import texel_uncertainty
 
-from fit_fixtures import colour_problem, make_config, sphere_scene, stripes
-
-
-def _holding_gradients():
-    """Another live scene with a gradient-tracking roughness in its bitmap: what makes Dr.Jit refuse."""
-    other = Problem.build(make_config(sphere_scene(stripes()), ["roughness"], start_resolution=8, max_resolution=8))
-    rough = other.fitted[0]
-    other.put_physical({rough.key: np.full_like(other.start_value(rough), 0.4)}, track=[rough.key])
-    return other
+from fit_fixtures import colour_problem, holding_gradients
 
 
 def test_the_tangent_image_is_the_renders_derivative():
@@ -46,7 +37,7 @@ def test_a_refused_forward_render_names_its_cause_and_the_uncertainty_falls_back
     """With another scene holding gradient-tracking values, the tangent render raises ``ForwardModeRefused``;
     the uncertainty then takes each parameter's whole-move curvature from its random probes, says so in its
     notes, and its constant's sigma is near the exact directions' (once that scene is gone)."""
-    other = _holding_gradients()
+    other = holding_gradients()
     problem, starts = colour_problem()
     key = problem.fitted[0].key
     leaves = problem.put_physical(starts, track=[key])

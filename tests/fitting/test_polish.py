@@ -3,7 +3,7 @@ import numpy as np
 
 import materials  # noqa: F401
 
-from fit_fixtures import make_config, map_config, sphere_scene
+from fit_fixtures import holding_gradients, make_config, map_config, sphere_scene
 from fitting import fit, open_fit, optimize
 from fitting.polish import bounded_step
 from fitting.problem import Problem
@@ -83,3 +83,18 @@ def test_the_unbiased_judge_leaves_out_the_renders_own_variance():
     biased_drop = loss[False, 4] - loss[False, 32]
     assert biased_drop > 0.2 * loss[False, 32], loss
     assert abs(loss[True, 4] - loss[True, 32]) < 0.2 * biased_drop, loss
+
+
+def test_a_refused_forward_render_leaves_the_constants_unpolished_and_says_so(tmp_path):
+    """Where Dr.Jit refuses the tangent renders (another scene holds gradient-tracking values), the constants keep the
+    optimiser's last values, each record names the cause and the report's warnings say they were not polished."""
+    other = holding_gradients()
+    config = make_config(sphere_scene(0.3), ["metallic", "roughness"], res=16, views=2, iterations=4, spp=4, seed=2)
+    result = fit(config, tmp_path / "fit")
+    for name in ("metallic", "roughness"):
+        polish = result.report["params"][name]["polish"]
+        assert polish["steps"] == 0 and "not polished" in polish["note"], polish
+        assert polish["value_after"] == polish["value_before"]
+    line = next(w for w in result.report["warnings"] if "not polished after the last step" in w)
+    assert line.startswith("metallic, roughness: ") and "another scene in this process" in line, line
+    del other
