@@ -62,8 +62,9 @@ from .latents import Latents
 from .metrics import psnr
 from .outputs import (OutputFolder, loss_chart, write_coverage, write_index, write_json, write_map,
                       write_side_by_side, write_truth_and_error, write_uncertainty)
-from .polish import polish_constants
+from .polish import polish_constants, polished_keys
 from .problem import Problem
+from .progress import AnalysisStages
 from .regions import partitions
 from .release import choose_released
 from .resample import level_for
@@ -153,6 +154,7 @@ class FitRun:
         self.view_loss = ViewLoss(problem, self.loss_fn, self.settings.spp, frozen=FROZEN)
         #: Filled by ``analyse``: the chosen answers, their sigma, the selection's evidence.
         self.final, self.sigma, self.selection, self.analysis_seconds = None, {}, {}, 0.0
+        self.analysis_stages = {}  # {stage: seconds} of the analysis (fitting.progress.AnalysisStages)
         self.inflation = {}  # key -> the median factor on a texel's variance from its material's other maps
         self.correlation = {}  # key -> the median texel's correlation with its 2 x 2 tile (uncertainty.py)
         self.noise_factor = {}  # key -> its pixels' noise against the mean pixel's, by information (uncertainty.py)
@@ -252,12 +254,25 @@ class FitRun:
         """After the last step: every texel's uncertainty, then the simplest model the views support
         (fitting/uncertainty.py, fitting/select.py). Not charged to the budget: its time is reported apart."""
         t0 = time.perf_counter()
+        stages = AnalysisStages(self.settings.progress)
+        try:
+            self._analyse(stages)
+        finally:
+            stages.close()
+        self.analysis_stages = {name: round(seconds, 3) for name, seconds in stages.seconds.items()}
+        self.analysis_seconds = time.perf_counter() - t0
+
+    def _analyse(self, stages: AnalysisStages):
+        if self.decayed is not None:
+            stages.begin("release")
         estimates = self.released_estimates()
         step_variance, polish_warning = {}, None
-        if POLISH:  # read here, so that a reanalysis can turn it off
+        if POLISH and polished_keys(self.problem):  # read here, so that a reanalysis can turn it off
+            stages.begin("polish")
             polished = polish_constants(self.problem, estimates, self.judge_spp, self.settings.seed)
             estimates, step_variance, self.polish = polished.answers, polished.step_variance, polished.record
             polish_warning = polished.warning
+        stages.begin("uncertainty")
         spread = {key: self.latents.iterate_spread(key) for key in self.latents.fitted}
         # The regions each map's simpler models are built on: the curvature of each moved as one is measured with
         # the texels' (for a region model's distance from the optimum, ``_with_region_distance``).
@@ -271,8 +286,9 @@ class FitRun:
             refit_with={"loss_fn": self.loss_fn, "spp": judge_spp, "seed": self.settings.seed,
                         "lr": self.settings.constant_lr, "frozen": FROZEN},
             whole_variance=found.coupled_whole_variance(), terms=found.terms, constant_terms=found.constant_terms,
-            offered=offered)
+            offered=offered, begin=stages.begin)
         if uncertainty.REGION_DISTANCE:  # read here, so that a reanalysis can turn it off
+            stages.begin("region distance")
             sigmas, terms = self._with_region_distance(chosen, selection, sigmas, terms, offered,
                                                        found.region_curvature or {})
         self.sigma = {key: np.asarray(sigmas.get(key, found.sigma[key]), np.float64) for key in found.sigma}
@@ -289,7 +305,6 @@ class FitRun:
         self.final, self.selection = chosen, selection
         self.noise_variance = found.noise_variance
         self.analysis_notes = list(found.notes or []) + ([polish_warning] if polish_warning else [])
-        self.analysis_seconds = time.perf_counter() - t0
 
     def _with_region_distance(self, chosen, selection, sigmas, terms, offered, curvature) -> tuple[dict, dict]:
         """The sigmas and terms of the maps answered by regions, widened by how far each region's constant is from
@@ -529,7 +544,8 @@ class FitRun:
                 "step": "frozen" if self.view_loss.frozen else "traced", "views": len(self.problem.sensors),
                 "held_out_views": len(self.problem.held_sensors), "held_out_psnr": held_psnr, "params": per,
                 "level_changes": state.level_changes, "warnings": warnings,
-                "analysis_seconds": self.analysis_seconds, "compile_seconds": self.compile_seconds,
+                "analysis_seconds": self.analysis_seconds, "analysis_stages": self.analysis_stages,
+                "compile_seconds": self.compile_seconds,
                 "colour_start": self.colour_start,
                 "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",
                 "config": config_print, "history": thinned(state.history)}

@@ -7,6 +7,8 @@ pace), and steps otherwise; its description shows each map's current level.
 """
 from __future__ import annotations
 
+import time
+
 
 class Progress:
     def __init__(self, run):
@@ -74,4 +76,53 @@ class Progress:
             self.bar.close()
 
 
-__all__ = ["Progress"]
+class AnalysisStages:
+    """The analysis after the last step, stage by stage: a bar of its stages where the fit shows progress (the
+    analysis of an 8-view WaterBottle takes one to three minutes, after the fit's own bar has closed), and each
+    stage's seconds for ``report.json`` (``analysis_stages``: where the time after the budget goes).
+
+    ``begin(name)`` ends the stage under way (its time is the time since it began) and starts ``name``;
+    ``close()`` ends the last. A stage a fit does not need (no constant to polish, no decayed map) is not begun,
+    and the bar ends full."""
+
+    #: Every stage, in the order an analysis runs them (the bar's total).
+    NAMES = ("release", "polish", "uncertainty", "candidates", "refit", "flips", "region distance")
+
+    def __init__(self, show: bool):
+        self.seconds = {}
+        self.bar = None
+        if show:
+            from tqdm import tqdm
+
+            # No rate or time left: the stages differ in cost by a hundredfold.
+            self.bar = tqdm(total=len(self.NAMES), desc="pbrfit analysis", dynamic_ncols=True, leave=False,
+                            bar_format="{desc}: {n}/{total} stages done [{elapsed}{postfix}]")
+        self._current, self._since = None, time.perf_counter()
+
+    def _end(self):
+        now = time.perf_counter()
+        if self._current is not None:
+            self.seconds[self._current] = self.seconds.get(self._current, 0.0) + now - self._since
+        self._since = now
+
+    def begin(self, name: str):
+        self._end()
+        self._current = name
+        if self.bar is not None:
+            if name in self.NAMES:  # the stages passed over count as done
+                self.bar.update(max(0, self.NAMES.index(name) - self.bar.n))
+            self.bar.set_postfix_str(name)
+
+    def close(self):
+        self._end()
+        self._current = None
+        if self.bar is not None:
+            self.bar.update(self.bar.total - self.bar.n)
+            self.bar.close()
+
+
+def no_stages(name: str):
+    """``AnalysisStages.begin`` for a caller that keeps no account (a test, a benchmark)."""
+
+
+__all__ = ["Progress", "AnalysisStages", "no_stages"]

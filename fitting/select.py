@@ -47,6 +47,7 @@ import numpy as np
 from .coarse import coarser_map, coarser_shapes
 from .flips import try_flips
 from .params import surface_of
+from .progress import no_stages
 from .refine import refit
 from .regions import fit_regions, partitions, region_sigmas, region_values, shared_map
 from .resample import resize
@@ -289,7 +290,8 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
 def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma: dict | None = None,
                   value_sigma: dict | None = None, refit_with: dict | None = None,
                   whole_variance: dict | None = None, terms: dict | None = None,
-                  constant_terms: dict | None = None, offered: dict | None = None) -> tuple[dict, dict, dict, dict]:
+                  constant_terms: dict | None = None, offered: dict | None = None,
+                  begin=no_stages) -> tuple[dict, dict, dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
     sigma {key: array} of the chosen answers, {key: {term: variance}} what those sigmas are made of).
 
@@ -304,7 +306,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     ``constant_sigma``); ``refit_with`` {"loss_fn", "spp", "seed", "lr"}: refit the chosen models of few degrees
     of freedom on the fitted views (``fitting.refine``), kept where the judge finds them no worse. Last, each region
     of a metallic-roughness material has its other explanation judged (``fitting.flips``). ``offered`` {key:
-    [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``)."""
+    [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``). ``begin(name)``: called
+    as each part begins ("candidates", "refit", "flips"; ``fitting.progress.AnalysisStages.begin``)."""
+    begin("candidates")
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
     no_evidence, traded = {}, {}
     for fp in problem.fitted:
@@ -365,6 +369,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                 chosen = dict(chosen, **{fp.key: options[fp.key][-1]})
                 best = judge.residuals(current(chosen))
                 best_loss = judge.loss(best, dof(chosen))
+    begin("refit")
     refitted = set()
     refits = {}
     if refit_with is not None:
@@ -408,6 +413,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
                 refitted.update(keys)
+    begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
     ambiguous = {}
     for fp in problem.fitted:

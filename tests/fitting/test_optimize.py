@@ -265,3 +265,16 @@ def test_a_ladder_levels_compile_is_not_charged_to_the_budget(monkeypatch):
     assert report["seconds"] < 2.0 + 1.0, "the slow warm-ups were charged to the budget"
     assert report["iterations"] - changes[0]["step"] >= 3, "the finer level ran for a step only"
     assert report["compile_seconds"] > 0.0
+
+
+def test_the_analysis_is_accounted_stage_by_stage():
+    """``analysis_stages``: where the time after the budget went, stage by stage, in the analysis's order; the
+    stages add up to the analysis's seconds (less what lies between them: reading the answers, the report)."""
+    from fitting.progress import AnalysisStages
+
+    result = fit(map_config(iterations=6))
+    stages, total = result.report["analysis_stages"], result.report["analysis_seconds"]
+    assert list(stages) == [name for name in AnalysisStages.NAMES if name in stages], stages
+    assert {"uncertainty", "candidates", "refit", "flips"} <= set(stages), stages
+    assert all(seconds >= 0 for seconds in stages.values())
+    assert 0.9 * total <= sum(stages.values()) <= total + 1e-3, (stages, total)

@@ -53,6 +53,7 @@ def test_a_short_fit_of_two_constants_that_trade_is_polished_to_within_its_sigma
         before, after = polish["value_before"][0], polish["value_after"][0]
         assert abs(after - truth) < abs(before - truth), (name, before, after)
         assert p["calibration"] == 1.0, (name, p["value"], p["sigma_median"])
+    assert result.report["analysis_stages"]["polish"] > 0
     # The same fit analysed without it: confidently wrong.
     monkeypatch.setattr(optimize, "POLISH", False)
     run = open_fit(config, tmp_path / "fit")
@@ -66,6 +67,7 @@ def test_a_short_fit_of_two_constants_that_trade_is_polished_to_within_its_sigma
 def test_a_map_is_not_polished():
     result = fit(map_config(iterations=6))
     assert "polish" not in result.report["params"]["roughness"]
+    assert "polish" not in result.report["analysis_stages"]
 
 
 def test_the_unbiased_judge_leaves_out_the_renders_own_variance():
