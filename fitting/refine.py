@@ -34,6 +34,10 @@ from .step import ViewLoss, step_seeds
 STEPS = 256
 #: The rate at the last step, as a share of the first.
 FINAL_RATE = 0.05
+#: The samples per pixel of the first half's steps, as a share of the judge's (read at each refit). The answer is
+#: the mean of the second half's iterates, which run at the judge's samples; the first half has only to bring the
+#: values near it, and its renders are most of the refit's cost.
+EARLY_SPP_SHARE = 1.0
 
 
 def _layout(candidate):
@@ -86,6 +90,9 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
     # Frozen, a step replays one recording (a traced step's Python tracing was most of a small refit's time:
     # 64 steps, 2.7 s of a tiny fit's 3.6 s).
     view_loss = ViewLoss(problem, loss_fn, spp, frozen=frozen, scene_values=textures)
+    early_spp = max(1, int(round(spp * EARLY_SPP_SHARE)))
+    early_loss = view_loss if early_spp == spp else ViewLoss(problem, loss_fn, early_spp, frozen=frozen,
+                                                             scene_values=textures)
     weight = dr.opaque(mi.Float, 1.0)
     count = len(problem.sensors)
     averages = {key: None for key in targets}
@@ -98,9 +105,10 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
             rate = lr * (FINAL_RATE + (1 - FINAL_RATE) * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
             adam.set_learning_rate({key: dr.opaque(mi.Float, rate) for key in targets})
             latents = {key: adam[key] for key in targets}
-            _, grads = view_loss.function(problem.scene, latents, widths, problem.target_tensors[view],
-                                          problem.sensors[view],
-                                          dr.opaque(mi.UInt32, step_seeds(seed + 7919, step, view)), weight)
+            body = early_loss if step < steps // 2 else view_loss
+            _, grads = body.function(problem.scene, latents, widths, problem.target_tensors[view],
+                                     problem.sensors[view],
+                                     dr.opaque(mi.UInt32, step_seeds(seed + 7919, step, view)), weight)
             for key in targets:
                 dr.set_grad(latents[key], grads[key])
             adam.step()
@@ -112,7 +120,8 @@ def refit(problem, chosen: dict, loss_fn, spp: int, seed: int, lr: float, steps:
                     latent = np.asarray(dr.detach(adam[key]).numpy(), np.float64)
                     averages[key] = latent if averages[key] is None else averages[key] + (latent - averages[key]) / n
     finally:
-        view_loss.release()  # outside any frozen call (fitting/step.py)
+        view_loss.release()  # outside any frozen call (fitting/step.py); twice on one body is harmless
+        early_loss.release()
     out = {}
     for key in targets:
         values, index, shape = layouts[key]
