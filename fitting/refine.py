@@ -34,9 +34,10 @@ from .step import ViewLoss, step_seeds
 STEPS = 256
 #: The rate at the last step, as a share of the first.
 FINAL_RATE = 0.05
-#: The samples per pixel of the first half's steps, as a share of the judge's (read at each refit). The answer is
-#: the mean of the second half's iterates, which run at the judge's samples; the first half has only to bring the
-#: values near it, and its renders are most of the refit's cost.
+#: The samples per pixel of the first half's steps, as a share of the judge's (read at each refit, so that a
+#: reanalysis can change it). The answer is the mean of the second half's iterates, which run at the judge's
+#: samples. Measured at 0.25 on WaterBottle: the refit 15-28 % faster (a step's cost is mostly fixed) and its answers
+#: worse, metallic regions 0.028 -> 0.070 off under ``helipad`` (docs/fitting.md, "Where the analysis's time goes").
 EARLY_SPP_SHARE = 1.0
 
 
