@@ -58,7 +58,9 @@ TILE = 8
 #: The seed offset of an unbiased judge's second render of each view (``HeldOutJudge(unbiased=True)``).
 UNBIASED_SEEDS = 50_000
 #: Whether the model selection's judge (and the release's, ``fitting.release``) is the unbiased one (read at each
-#: selection, so that a reanalysis can compare the two on the same fits).
+#: selection, so that a reanalysis can compare the two on the same fits). Off: measured on nine corpus fits, it chose
+#: worse (its loss is about a third of the squared one, so every margin stated as a share of the loss tightens) and
+#: widened sigmas more (docs/fitting.md, "The unbiased judge in the model selection, measured").
 UNBIASED_SELECTION = False
 #: A parameter whose single value's sigma is at least this share of the prior's spread has no evidence in the
 #: views (they add less than half the information the range itself gives): it is held at its start.
