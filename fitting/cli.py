@@ -310,7 +310,9 @@ def run_fit_command(config_path, out_dir, resume: bool = False, overwrite: bool 
         print(f"pbrfit: warning: {line}", file=sys.stderr)
     errs = ", ".join(f"{n} RMSE {p['rmse_seen']:.3f} ({100 * p['seen_fraction']:.0f}% seen)"
                      for n, p in result.report["params"].items() if p.get("rmse_seen") is not None)
+    analysis = result.report.get("analysis_seconds") or 0.0
     print(f"pbrfit: done in {result.report['seconds']:.1f} s, {result.report['iterations']} steps"
+          + (f" (and {analysis:.1f} s of analysis)" if analysis else "")
           + (f"; {errs}" if errs else "") + f"; outputs in {out_dir} (open {Path(out_dir) / 'index.html'})")
     return 0
 

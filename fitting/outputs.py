@@ -302,6 +302,10 @@ def release_text(entry: dict) -> str:
 def _figure_rows(report: dict) -> list[tuple[str, str]]:
     rows = [("status", report.get("status", "?")), ("message", report.get("message") or ""),
             ("steps", str(report.get("iterations"))), ("seconds (steps)", f"{report.get('seconds') or 0:.1f}")]
+    if report.get("analysis_stages"):  # where the time after the budget went, the costliest stage first
+        stages = sorted(report["analysis_stages"].items(), key=lambda item: -item[1])
+        rows.append(("seconds (analysis)", f"{report.get('analysis_seconds') or 0:.1f}: " +
+                     ", ".join(f"{name} {seconds:.1f}" for name, seconds in stages)))
     for name, p in (report.get("params") or {}).items():
         for field_name in ("model", "rmse_seen", "rmse_initial", "rmse_resolved", "rmse_identifiable",
                            "identifiable_fraction", "calibration", "seen_fraction", "value"):

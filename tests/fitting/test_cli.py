@@ -68,3 +68,14 @@ def test_broken_model_is_one_line(tmp_path, capsys, shared_asset):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "BoxTextured.gltf" in err[0], err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_a_fit_from_the_command_line_says_what_its_steps_and_its_analysis_took(tmp_path, capsys):
+    config = tmp_path / "fit.toml"
+    config.write_text('[scene]\npreset = "pbr_spheres"\n\n[target]\nviews = 2\nresolution = 16\nspp = 8\n\n'
+                      '[fit]\nparams = ["metallic"]\niterations = 4\nspp = 2\nprogress = false\n')
+    out = tmp_path / "out"
+    assert main(["fit", str(config), "--out", str(out)]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("pbrfit: done in ") and " 4 steps (and " in line and " s of analysis)" in line, line
+    assert (out / "index.html").is_file() and str(out / "index.html") in line

@@ -38,6 +38,9 @@ def test_the_page_exists_while_interrupted_and_after_resume_with_the_final_figur
     assert {"renders/view_00.png", "truth/roughness.png", "error/roughness.png"} <= links
     # The release is on by default: the page says which branch the views kept.
     assert re.search(r"roughness: release</th><td>(decayed|released) kept \(the released map rendered", page)
+    # And where the analysis's time went, its costliest stage first.
+    costliest = max(report["analysis_stages"], key=report["analysis_stages"].get)
+    assert re.search(rf"seconds \(analysis\)</th><td>[0-9.]+: {costliest} [0-9.]+, ", page), page
     # What keeps the texels that are not identifiable so, largest first (this short fit leaves most of them so).
     causes = report["params"]["roughness"]["unidentifiable_by"]
     assert causes, report["params"]["roughness"]
