@@ -467,7 +467,7 @@ def pixel_noise(residuals: list, tile: int = NOISE_TILE) -> np.ndarray:
     return np.repeat(np.repeat(mean, tile, axis=0), tile, axis=1)[:h, :w]
 
 
-def _reported_ratio(weighted: np.ndarray, curvature: np.ndarray, noise: float) -> float | None:
+def whole_noise_factor(weighted: np.ndarray, curvature: np.ndarray, noise: float) -> float | None:
     """The report's ``noise_factor``: ``heteroscedastic_factor``'s ratio over the whole parameter, unclipped. Its
     sums are of products of independent estimates and can come out negative where their own noise outweighs the
     pixels' (the random probes' did for a constant, which the report gave before its exact direction's: on 6 of 15
@@ -787,7 +787,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if HETEROSCEDASTIC:
             factor = heteroscedastic_factor(weighted[fp.key], jtj, noise)
             if float(np.sum(jtj)) > 0 and fp.kind == "map":  # a constant's is its exact direction's, below
-                noise_factor[fp.key] = _reported_ratio(weighted[fp.key], jtj, noise)
+                noise_factor[fp.key] = whole_noise_factor(weighted[fp.key], jtj, noise)
         informed = pooled_curvature(jtj, INFORMATION_POOL) if fp.kind == "map" else jtj
         posterior = (tile_marginal_variance(informed / (noise * factor), rho, 12.0 / span ** 2) *
                      inflation.get(fp.key, 1.0))
@@ -808,7 +808,7 @@ def texel_uncertainty(problem, answers: dict, probes: int = 4, spp: int = 8, see
         if HETEROSCEDASTIC and refused is None:  # one cell: the same ratio, nothing to pool
             factor_c = heteroscedastic_factor(weighted_c[fp.key], jtj_c, noise)
             if fp.kind == "constant" and float(np.sum(jtj_c)) > 0:
-                noise_factor[fp.key] = _reported_ratio(weighted_c[fp.key], jtj_c, noise)
+                noise_factor[fp.key] = whole_noise_factor(weighted_c[fp.key], jtj_c, noise)
         step2_c = square_of_independent(gradient_c[fp.key]) / np.maximum(jtj_c, 1e-30) ** 2
         if step_variance and fp.key in step_variance:  # the polish's last step: its tangents' and residuals' noise
             step2_c = step2_c + np.asarray(step_variance[fp.key], np.float64).ravel()[: fp.channels]

@@ -400,6 +400,21 @@ def test_heteroscedastic_factor_is_the_noise_a_texel_sees_against_the_mean_pixel
     np.testing.assert_allclose(heteroscedastic_factor(-curvature * noise, curvature, noise), lo)
 
 
+def test_the_reported_noise_factor_is_the_whole_ratio_unclipped_and_none_where_its_sums_come_out_negative():
+    """``report.json``'s ``noise_factor``: the ratio over the whole parameter as measured (3 here, past no clip),
+    not the texels' clipped factors; a negative estimate is no ratio at all (None, and the report says why)."""
+    from fitting.optimize import NOISE_FACTOR_UNMEASURED
+    from fitting.uncertainty import whole_noise_factor
+
+    curvature = np.ones((4, 4, 1))
+    assert whole_noise_factor(curvature * 0.03, curvature, 0.01) == pytest.approx(3.0)
+    assert whole_noise_factor(curvature * 0.002, curvature, 0.01) == pytest.approx(0.2)
+    weighted = np.full((4, 4, 1), 0.01)
+    weighted[0, 0] = -1.0  # one noisy product outweighs the rest
+    assert whole_noise_factor(weighted, curvature, 0.01) is None
+    assert "negative" in NOISE_FACTOR_UNMEASURED
+
+
 def test_the_report_says_which_term_keeps_texels_unidentifiable():
     """Each seen texel that is not identifiable is put down to the largest term of its variance: here the views'
     information leaves a quarter wide, the candidates not told apart another quarter; unseen texels count for
