@@ -40,6 +40,11 @@ COLOUR_COUNTS = (16, 4)
 MAX_REGIONS = 256
 #: A texel whose sigma is at most this share of the range counts as resolved when a region's spread is measured.
 RESOLVED_SIGMA = 0.05
+#: How a region's spread beyond its texels' noise is estimated (``region_sigmas``; read at each call, so that a
+#: reanalysis can compare): True, the mean of the texels' squared deviations less their variances, clipped at 0 once
+#: (unbiased where the truth is constant); False, each texel's excess clipped at 0 before the mean, which is positive
+#: for noise alone (a texel's excess of pure noise averages half its variance once clipped).
+UNBIASED_SPREAD = False
 #: Pixels drawn for the k-means (the labels of all texels follow from the centres).
 KMEANS_SAMPLE = 20_000
 
@@ -289,8 +294,12 @@ def region_sigmas(shares, answer, sigma, variance, lo: float, hi: float) -> np.n
     safe = np.maximum(total, 1e-300)
     mean = (weight * a[:, None, :]).sum(axis=0) / safe
     # A texel across a border is predicted by the regions it covers, in proportion.
-    excess = np.maximum((a - np.einsum("tr,rc->tc", shares, mean)) ** 2 - s ** 2, 0.0)
-    spread = np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0)
+    excess = (a - np.einsum("tr,rc->tc", shares, mean)) ** 2 - s ** 2
+    if UNBIASED_SPREAD:
+        spread = np.maximum(np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0), 0.0)
+    else:
+        excess = np.maximum(excess, 0.0)
+        spread = np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0)
     return np.sqrt(np.minimum(variance + spread, (hi - lo) ** 2 / 12.0))
 
 
