@@ -43,7 +43,9 @@ RESOLVED_SIGMA = 0.05
 #: How a region's spread beyond its texels' noise is estimated (``region_sigmas``; read at each call, so that a
 #: reanalysis can compare): True, the mean of the texels' squared deviations less their variances, clipped at 0 once
 #: (unbiased where the truth is constant); False, each texel's excess clipped at 0 before the mean, which is positive
-#: for noise alone (a texel's excess of pure noise averages half its variance once clipped).
+#: for noise alone (a texel's excess of pure noise averages half its variance once clipped). Off: measured on five
+#: corpus fits, clipped once it left two calibrations below 90 % (the maps' resolved texels are further off than
+#: their sigma says, which the clipped excess carries; docs/fitting.md, "A region's spread clipped once").
 UNBIASED_SPREAD = False
 #: Pixels drawn for the k-means (the labels of all texels follow from the centres).
 KMEANS_SAMPLE = 20_000

@@ -71,6 +71,30 @@ def test_a_region_is_at_least_as_uncertain_as_the_whole_parameter_over_its_share
     np.testing.assert_allclose(coupled.values, alone.values)
 
 
+def test_a_regions_spread_counts_what_its_texels_vary_beyond_their_noise_and_not_the_noise(monkeypatch):
+    """Texels of a constant truth, each off it by its own noise (sigma 0.02): the region's sigma is its least
+    squares' alone, not the noise's clipped excess (each texel's excess clipped at 0 before the mean averages half
+    its variance: sigma 0.014 from noise alone). A truth of two values 0.1 apart within one region: the spread is
+    their half difference either way."""
+    from fitting import regions
+    from fitting.regions import region_sigmas
+
+    rng = np.random.default_rng(7)
+    texels = 4096
+    shares = np.ones((texels, 1))
+    sigma = np.full((texels, 1), 0.02)
+    variance = np.full((1, 1), 1e-6)
+    noise = 0.4 + 0.02 * rng.standard_normal((texels, 1))
+    two = noise + np.where(np.arange(texels)[:, None] % 2 == 0, 0.05, -0.05)
+    monkeypatch.setattr(regions, "UNBIASED_SPREAD", True)
+    assert region_sigmas(shares, noise, sigma, variance, 0.0, 1.0)[0, 0] < 0.004
+    np.testing.assert_allclose(region_sigmas(shares, two, sigma, variance, 0.0, 1.0)[0, 0], 0.05, rtol=0.05)
+    monkeypatch.setattr(regions, "UNBIASED_SPREAD", False)
+    np.testing.assert_allclose(region_sigmas(shares, noise, sigma, variance, 0.0, 1.0)[0, 0],
+                               0.02 * np.sqrt(0.48), rtol=0.1)
+    assert region_sigmas(shares, two, sigma, variance, 0.0, 1.0)[0, 0] >= 0.05
+
+
 def test_sharing_gives_unresolved_texels_their_regions_value_and_keeps_resolved_ones():
     labels = np.zeros((8, 8), np.int64)
     labels[:, 4:] = 1
