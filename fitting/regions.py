@@ -297,11 +297,9 @@ def region_sigmas(shares, answer, sigma, variance, lo: float, hi: float) -> np.n
     mean = (weight * a[:, None, :]).sum(axis=0) / safe
     # A texel across a border is predicted by the regions it covers, in proportion.
     excess = (a - np.einsum("tr,rc->tc", shares, mean)) ** 2 - s ** 2
-    if UNBIASED_SPREAD:
-        spread = np.maximum(np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0), 0.0)
-    else:
-        excess = np.maximum(excess, 0.0)
-        spread = np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0)
+    if not UNBIASED_SPREAD:
+        excess = np.maximum(excess, 0.0)  # each texel's own, before the mean
+    spread = np.maximum(np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0), 0.0)
     return np.sqrt(np.minimum(variance + spread, (hi - lo) ** 2 / 12.0))
 
 
