@@ -1,4 +1,6 @@
 """The Gauss-Newton polish of the fitted constants after the last step (fitting/polish.py)."""
+import gc
+
 import numpy as np
 
 import materials  # noqa: F401
@@ -92,11 +94,14 @@ def test_a_refused_forward_render_leaves_the_constants_unpolished_and_says_so(tm
     optimiser's last values, each record names the cause and the report's warnings say they were not polished."""
     other = holding_gradients()
     config = make_config(sphere_scene(0.3), ["metallic", "roughness"], res=16, views=2, iterations=4, spp=4, seed=2)
-    result = fit(config, tmp_path / "fit")
+    try:
+        result = fit(config, tmp_path / "fit")
+    finally:  # the later tests of this process need forward mode
+        del other
+        gc.collect()
     for name in ("metallic", "roughness"):
         polish = result.report["params"][name]["polish"]
         assert polish["steps"] == 0 and "not polished" in polish["note"], polish
         assert polish["value_after"] == polish["value_before"]
     line = next(w for w in result.report["warnings"] if "not polished after the last step" in w)
     assert line.startswith("metallic, roughness: ") and "another scene in this process" in line, line
-    del other
