@@ -98,9 +98,9 @@ def normal_equations(problem, answers: dict, keys: list, tangent_spp: int, resid
     channels of ``keys`` (fitted constants, in order), at ``answers``. Raises ``ForwardModeRefused``."""
     size = sum(fp.channels for fp in keys)
     normal, gradient, covariance = np.zeros((size, size)), np.zeros(size), np.zeros((size, size))
+    problem.put_physical(answers)  # and again after each view's tangents, which leave their tracked leaves in place
     for v, sensor in enumerate(problem.sensors):
         target = np.asarray(problem.targets[v], np.float64)[..., :3]
-        problem.put_physical(answers)
         residuals = [problem.render(sensor, residual_spp, seed + 1009 * v + 2 * k)[..., :3] - target
                      for k in range(2)]
         leaves = _leaves(problem, answers)
