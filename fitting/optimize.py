@@ -89,8 +89,9 @@ MEDIAN_WINDOW = 25
 #: ``JUDGE_SPP_FACTOR`` times a step's, at least ``JUDGE_MIN_SPP``.
 JUDGE_MIN_SPP, JUDGE_SPP_FACTOR = 16, 4
 #: ``report.json``'s word where a parameter's ``noise_factor`` is None (``fitting.uncertainty``).
-NOISE_FACTOR_UNMEASURED = ("the probes' estimate of its pixels' noise came out negative (their own noise outweighs "
-                           "it): not measured; its sigma takes the mean pixel's noise")
+NOISE_FACTOR_UNMEASURED = ("the estimate of its pixels' noise (sums of products of independent renders) came out "
+                           "negative, their own noise outweighing it: not measured; its sigma takes the mean pixel's "
+                           "noise")
 #: After the last step, the fitted constants take judged Gauss-Newton steps before the analysis (fitting/polish.py);
 #: False: the analysis starts from the optimiser's answers, as before (read at each analysis).
 POLISH = True
