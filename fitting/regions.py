@@ -85,7 +85,7 @@ class RegionModel:
         return RegionModel(self.partition, np.asarray(values, np.float64), self.sigma, self.shares, self.fallback,
                            self.fallback_sigma, self.variance)
 
-    def _painted(self, per_region, outside) -> np.ndarray:
+    def painted(self, per_region, outside) -> np.ndarray:
         """(h, w, C) on the partition's grid: each labelled texel its region's row of ``per_region`` (R, C), an
         unlabelled one ``outside``."""
         labels = self.partition.labels
@@ -94,7 +94,7 @@ class RegionModel:
 
     def as_map(self) -> tuple[np.ndarray, np.ndarray]:
         """(answer, sigma), each (h, w, C) on the partition's grid."""
-        return self._painted(self.values, self.fallback), self._painted(self.sigma, self.fallback_sigma)
+        return self.painted(self.values, self.fallback), self.painted(self.sigma, self.fallback_sigma)
 
     def terms_map(self) -> dict:
         """{term: variance (h, w, C)} on the partition's grid, as ``as_map``'s sigma is made: "information" (the
@@ -102,8 +102,8 @@ class RegionModel:
         texels, ``region_sigmas``)."""
         information = np.minimum(self.variance, self.sigma ** 2)
         spread = np.maximum(self.sigma ** 2 - self.variance, 0.0)
-        return {"information": self._painted(information, self.fallback_sigma ** 2),
-                "model_spread": self._painted(spread, 0.0)}
+        return {"information": self.painted(information, self.fallback_sigma ** 2),
+                "model_spread": self.painted(spread, 0.0)}
 
     def prediction(self, shape) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variance) of each texel of the map grid ``shape`` (h, w, C) under this model."""
@@ -278,6 +278,21 @@ def fit_regions(partition: Partition, answer, sigma, lo: float, hi: float, whole
     return RegionModel(partition, values, region_sigma, F, fallback, fallback_sigma, variance)
 
 
+def resolved_deviations(shares, answer, sigma, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(deviation (N, C), weight (N, R, C), total (R, C)) of a map's texels ``answer`` (N, C) from their regions'
+    means: each region's mean over its *resolved* texels (sigma ``sigma`` at most ``RESOLVED_SIGMA`` of the range),
+    weighted by their ``shares`` (N, R) of it; a texel across a border is predicted by the regions it covers, in
+    proportion. ``weight``: each resolved texel's share of each region (0 for the others), ``total`` its sum."""
+    a = np.asarray(answer, np.float64)
+    channels = np.shape(answer)[-1]
+    a, s = a.reshape(-1, channels), np.asarray(sigma, np.float64).reshape(-1, channels)
+    resolved = (s <= RESOLVED_SIGMA * (hi - lo)).astype(np.float64)
+    weight = shares[:, :, None] * resolved[:, None, :]  # (texels, R, C)
+    total = weight.sum(axis=0)
+    mean = (weight * a[:, None, :]).sum(axis=0) / np.maximum(total, 1e-300)
+    return a - np.einsum("tr,rc->tc", shares, mean), weight, total
+
+
 def region_sigmas(shares, answer, sigma, variance, lo: float, hi: float) -> np.ndarray:
     """(R, C) sigma of each region's constant: its least-squares variance plus the spread of the region's
     *resolved* texels (sigma at most ``RESOLVED_SIGMA`` of the range) around their own mean, beyond their
@@ -286,19 +301,15 @@ def region_sigmas(shares, answer, sigma, variance, lo: float, hi: float) -> np.n
     Around their own mean, not around the region's constant: a map that has not converged is offset from
     the truth region by region (measured on the ``piecewise`` case after 250 steps: its metallic regions
     read 0.80-0.86 where the truth is 1), and that offset is the map's lag, not detail that a constant
-    misses; the weakly seen texels are left out for the same reason."""
-    a = np.asarray(answer, np.float64)
+    misses; the weakly seen texels are left out for the same reason. How much of the spread is the truth's and
+    how much the map's own error, the views are asked later (``fitting.detail``)."""
     channels = variance.shape[1]
-    a, s = a.reshape(-1, channels), np.asarray(sigma, np.float64).reshape(-1, channels)
-    resolved = (s <= RESOLVED_SIGMA * (hi - lo)).astype(np.float64)
-    weight = shares[:, :, None] * resolved[:, None, :]  # (texels, R, C)
-    total = weight.sum(axis=0)
-    safe = np.maximum(total, 1e-300)
-    mean = (weight * a[:, None, :]).sum(axis=0) / safe
-    # A texel across a border is predicted by the regions it covers, in proportion.
-    excess = (a - np.einsum("tr,rc->tc", shares, mean)) ** 2 - s ** 2
+    s = np.asarray(sigma, np.float64).reshape(-1, channels)
+    deviation, weight, total = resolved_deviations(shares, answer, s, lo, hi)
+    excess = deviation ** 2 - s ** 2
     if not UNBIASED_SPREAD:
         excess = np.maximum(excess, 0.0)  # each texel's own, before the mean
+    safe = np.maximum(total, 1e-300)
     spread = np.maximum(np.where(total > 0, (weight * excess[:, None, :]).sum(axis=0) / safe, 0.0), 0.0)
     return np.sqrt(np.minimum(variance + spread, (hi - lo) ** 2 / 12.0))
 
@@ -327,4 +338,5 @@ def shared_map(model: RegionModel, answer, sigma, lo: float, hi: float) -> tuple
 
 
 __all__ = ["Partition", "RegionModel", "partitions", "colour_partition", "base_colour_texture", "fit_regions",
-           "shared_map", "region_sigmas", "texel_evidence", "floored_variance", "region_values", "perceptual", "shares_of", "label_grid", "REGION_GRID", "COLOUR_COUNTS"]
+           "shared_map", "region_sigmas", "resolved_deviations", "texel_evidence", "floored_variance", "region_values",
+           "perceptual", "shares_of", "label_grid", "REGION_GRID", "COLOUR_COUNTS"]

@@ -35,8 +35,10 @@ and is held at its start (``NO_EVIDENCE``), unless the views prefer the fitted v
 standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height, a normal map) fitted beside other
 maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the
 analysis sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss.
-Last, where a material's metallic and base colour are both fitted, each region's other explanation (a metal for a
-dielectric whose base colour absorbs the difference) is judged too (``fitting.flips``).
+Once chosen and refitted, a map answered by regions or a constant keeps in its sigma only the share of the map's
+detail around it that the views support (``fitting.detail``). Last, where a material's metallic and base colour
+are both fitted, each region's other explanation (a metal for a dielectric whose base colour absorbs the difference)
+is judged too (``fitting.flips``).
 """
 from __future__ import annotations
 
@@ -44,7 +46,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import detail as detail_support
 from .coarse import coarser_map, coarser_shapes
+from .detail import check_spreads
 from .flips import try_flips
 from .params import surface_of
 from .progress import no_stages
@@ -309,7 +313,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     of freedom on the fitted views (``fitting.refine``), kept where the judge finds them no worse. Last, each region
     of a metallic-roughness material has its other explanation judged (``fitting.flips``). ``offered`` {key:
     [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``). ``begin(name)``: called
-    as each part begins ("candidates", "refit", "flips"; ``fitting.progress.AnalysisStages.begin``)."""
+    as each part begins ("candidates", "refit", "detail check", "flips"; ``fitting.progress.AnalysisStages.begin``)."""
     begin("candidates")
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
     no_evidence, traded = {}, {}
@@ -415,6 +419,10 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
                 refitted.update(keys)
+    detail_checks = {}
+    if detail_support.DETAIL_CHECK:  # read here, so that a reanalysis can turn it off
+        begin("detail check")
+        chosen, detail_checks = check_spreads(problem, judge, chosen, best, best_loss, dof(chosen), answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
     ambiguous = {}
@@ -447,6 +455,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         elif fp.key in overruled:
             entry["note"] = ("its curvature says the views barely constrain it, but they prefer the fitted value "
                              "to the start by more than two standard errors: kept")
+        if fp.key in detail_checks:
+            entry["detail_check"] = detail_checks[fp.key].as_dict()
         if fp.name in flipped:
             entry["flips"] = flipped[fp.name].as_dict()
         if fp.key in ambiguous:

@@ -1,0 +1,160 @@
+"""How much of a map's detail the views support, around the simpler model chosen for it.
+
+A map answered by constants (per region, or one) carries in its sigma the spread of the map's resolved texels
+around their regions' means (``fitting.regions.region_sigmas``, the "model_spread" term): a truth that varies within
+a region must not be reported with a constant's confidence. But that spread is the map's deviations, and a map's
+deviations are the truth's detail *and* the map's own error, which its sigma does not always cover (measured on the
+``piecewise`` case, whose truth is constant per region: its resolved roughness texels lie 2.5 to 15 sigma off at the
+90th percentile, so every region read 0.02 to 0.10 of spread and 37 % of the texels stayed wider than 0.05, though
+the refitted regions are 0.003 off).
+
+The views tell the two apart. Give the chosen answer ``v`` the map's detail ``d`` (each resolved texel's deviation
+from its region's mean) scaled by ``k``: to first order the loss is ``L(k) = L(0) - 2 k b + k² c``, with ``c`` the
+detail's own effect on the renders and ``b`` its agreement with what ``v`` leaves unexplained. Where the truth is
+``v`` plus a detail ``delta`` and the map holds ``delta + e``, ``b / c`` is the share of the detail that is the
+truth's, ``Var(delta) / (Var(delta) + Var(e))`` when the error is independent of it. Three losses at common random
+numbers give it: ``L(1)`` and ``L(-1)`` beside ``L(0)``, ``c = (L(1) + L(-1) - 2 L(0)) / 2`` and
+``b = (L(-1) - L(1)) / 4``. The share is taken at its upper bound at ``SEEN_ERRORS`` standard errors, clipped to
+[0, 1], and the model's spread becomes that share of the detail's whole variance (its mean square, which holds the
+map's error too: ``Var(delta)`` is the share of ``Var(delta) + Var(e)``), never more than the spread was. Where the
+detail's effect on the renders is within noise (``c`` under ``SEEN_ERRORS`` standard errors) the views say nothing
+about it, and the spread is kept whole. The detail is cut, texel by texel, to what the answer can take both ways
+inside the range (``within_range``), so that the two renders are the one quadratic's two ends.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .regions import resolved_deviations
+from .resample import resize
+
+#: Whether the chosen models' spreads are checked against the views (read at each selection, so that a reanalysis can
+#: compare the same fits with and without it).
+DETAIL_CHECK = True
+#: Standard errors by which the detail's effect on the renders must stand out before the views' verdict on it counts,
+#: and by which the supported share is taken at its upper bound.
+SEEN_ERRORS = 2.0
+#: The models whose sigma holds a spread of the map's texels that this check weighs.
+CHECKED_MODELS = ("regions", "constant")
+
+
+@dataclass
+class DetailCheck:
+    """One parameter's check: the losses with the map's detail added (``plus``), taken away (``minus``) and
+    without it (``none``), what they give (``curvature`` = 2 c, ``slope`` = 4 b, with standard errors), and the share
+    of the model's spread kept (``share``; ``estimate``: b / c, None where the renders do not see the detail)."""
+
+    none: float
+    plus: float
+    minus: float
+    slope: float
+    slope_error: float
+    curvature: float
+    curvature_error: float
+    estimate: float | None
+    share: float
+
+    def as_dict(self) -> dict:
+        return {"share": self.share, "estimate": self.estimate,
+                "losses": {"without detail": self.none, "with detail": self.plus, "detail reversed": self.minus},
+                "curvature": self.curvature, "curvature_standard_error": self.curvature_error,
+                "slope": self.slope, "slope_standard_error": self.slope_error}
+
+
+def supported_share(none: float, plus: float, minus: float, slope_error: float,
+                    curvature_error: float) -> tuple[float | None, float]:
+    """(estimate, share) from the three losses (see the module docstring): the share of the detail the views
+    support, b / c, and its upper bound at ``SEEN_ERRORS`` standard errors clipped to [0, 1]; (None, 1) where the
+    detail's effect on the renders (2 c) is not ``SEEN_ERRORS`` standard errors above zero."""
+    curvature, slope = plus + minus - 2.0 * none, minus - plus
+    if not curvature > SEEN_ERRORS * curvature_error:
+        return None, 1.0
+    estimate = slope / (2.0 * curvature)
+    upper = (slope + SEEN_ERRORS * slope_error) / (2.0 * curvature)
+    return float(estimate), float(np.clip(upper, 0.0, 1.0))
+
+
+def detail_of(pick, answer, sigma, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(detail, raw) of the map around ``pick``'s model, each on ``pick``'s grid, or None where it has no detail.
+    ``detail``: each resolved texel's deviation from its regions' mean (``fitting.regions.resolved_deviations``; one
+    region for a constant), 0 for the others; ``raw``: each region's mean squared deviation over its resolved texels,
+    painted on its texels, the variance the detail holds before any of it is charged to the map's noise."""
+    answer = np.asarray(answer, np.float64)
+    channels = answer.shape[-1]
+    texels = answer.size // channels
+    regions = pick.regions if pick.model == "regions" else None
+    shares = regions.shares if regions is not None else np.ones((texels, 1))
+    s = np.asarray(sigma, np.float64).reshape(-1, channels)
+    deviation, weight, total = resolved_deviations(shares, answer, s, lo, hi)
+    deviation = np.where(weight.sum(axis=1) > 0, deviation, 0.0)
+    if not np.any(np.abs(deviation) > 1e-9):
+        return None
+    per_region = np.where(total > 0, (weight * deviation[:, None, :] ** 2).sum(axis=0) / np.maximum(total, 1e-300),
+                          0.0)
+    target = np.shape(pick.answer)
+    if regions is not None:
+        raw = regions.painted(per_region, 0.0)
+    else:
+        raw = np.broadcast_to(per_region[0], target)
+    deviation = deviation.reshape(answer.shape)
+    if target[:2] != answer.shape[:2]:
+        deviation = resize(deviation, target[:2]).reshape(target)
+    return deviation, np.broadcast_to(raw, target)
+
+
+def within_range(base, detail, lo: float, hi: float) -> np.ndarray:
+    """``detail`` cut, texel by texel, to what ``base`` can take both ways inside [lo, hi]: clipped on one side only,
+    the two renders would not be the one quadratic's two ends (a metal's region at 1 cannot go up)."""
+    room = np.minimum(base - lo, hi - base)
+    return np.sign(detail) * np.minimum(np.abs(detail), np.maximum(room, 0.0))
+
+
+def check_spreads(problem, judge, chosen: dict, best: list, best_loss: float, dof: int, answers: dict,
+                  sigma: dict) -> tuple[dict, dict]:
+    """(chosen, {key: DetailCheck}): each map answered by a model of ``CHECKED_MODELS`` whose sigma holds a
+    "model_spread" term has that term kept at the share of the map's detail the views support (module docstring).
+    ``chosen`` {key: Candidate}, ``best`` its squared residuals and ``best_loss`` its loss on ``judge`` at ``dof``
+    degrees of freedom; ``answers`` and ``sigma`` {key: array}: the fitted maps and their sigmas."""
+    checks = {}
+    for fp in problem.fitted:
+        pick = chosen.get(fp.key)
+        if (fp.kind != "map" or pick is None or pick.model not in CHECKED_MODELS or pick.sigma is None
+                or not pick.terms or "model_spread" not in pick.terms):
+            continue
+        spread = np.broadcast_to(np.asarray(pick.terms["model_spread"], np.float64), np.shape(pick.sigma))
+        if not np.any(spread > 0.0):
+            continue
+        lo, hi = fp.mapping.lo, fp.mapping.hi
+        found = detail_of(pick, answers[fp.key], sigma[fp.key], lo, hi)
+        if found is None:
+            continue
+        base = np.asarray(pick.answer, np.float64)
+        detail, raw = within_range(base, found[0], lo, hi), found[1]
+        if not np.any(np.abs(detail) > 1e-9):
+            continue
+        trials = []
+        for sign in (1.0, -1.0):
+            trial = {key: c.answer for key, c in chosen.items()}
+            trial[fp.key] = base + sign * detail
+            squared = judge.residuals(trial)
+            trials.append((squared, judge.loss(squared, dof)))
+        (plus_sq, plus), (minus_sq, minus) = trials
+        slope_error = judge.standard_error(minus_sq, plus_sq)
+        curvature_error = judge.standard_error([p + m for p, m in zip(plus_sq, minus_sq)], [2.0 * b for b in best])
+        estimate, share = supported_share(best_loss, plus, minus, slope_error, curvature_error)
+        checks[fp.key] = DetailCheck(best_loss, plus, minus, minus - plus, slope_error, plus + minus - 2.0 * best_loss,
+                                     curvature_error, estimate, share)
+        if share < 1.0:
+            # The truth's share of the detail's whole variance (its noise included: the share is of the detail as
+            # the map holds it), never more than the spread it replaces.
+            kept = np.minimum(spread, share * raw)
+            variance = np.asarray(pick.sigma, np.float64) ** 2 - (spread - kept)
+            terms = dict(pick.terms, model_spread=kept)
+            chosen = dict(chosen, **{fp.key: replace(pick, sigma=np.sqrt(np.maximum(variance, 1e-12)), terms=terms)})
+    return chosen, checks
+
+
+__all__ = ["check_spreads", "supported_share", "detail_of", "within_range", "DetailCheck", "DETAIL_CHECK",
+           "SEEN_ERRORS"]
