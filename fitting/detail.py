@@ -55,12 +55,45 @@ class DetailCheck:
     curvature_error: float
     estimate: float | None
     share: float
+    #: a region model's regions, each measured on the pixels that see it: [{"share", "estimate", "pixels"}]
+    regions: list | None = None
 
     def as_dict(self) -> dict:
-        return {"share": self.share, "estimate": self.estimate,
-                "losses": {"without detail": self.none, "with detail": self.plus, "detail reversed": self.minus},
-                "curvature": self.curvature, "curvature_standard_error": self.curvature_error,
-                "slope": self.slope, "slope_standard_error": self.slope_error}
+        out = {"share": self.share, "estimate": self.estimate,
+               "losses": {"without detail": self.none, "with detail": self.plus, "detail reversed": self.minus},
+               "curvature": self.curvature, "curvature_standard_error": self.curvature_error,
+               "slope": self.slope, "slope_standard_error": self.slope_error}
+        if self.regions is not None:
+            out["regions"] = self.regions
+        return out
+
+
+def quadratic(judge, none: list, plus: list, minus: list, masks: list | None = None) -> DetailCheck:
+    """The check's figures from the squared residual images (one per view of ``judge``) without the detail, with it
+    and with it reversed, over the pixels of ``masks`` ((H, W) bool per view; None: every pixel), each loss the mean
+    over every view's pixels (no charge per degree of freedom: the three share one model's)."""
+    if masks is not None:
+        none, plus, minus = ([q * m[..., None] for q, m in zip(images, masks)] for images in (none, plus, minus))
+    count = max(sum(q.size for q in none), 1)
+    l0, lp, lm = (sum(float(q.sum()) for q in images) / count for images in (none, plus, minus))
+    slope_error = judge.standard_error(minus, plus)
+    curvature_error = judge.standard_error([p + m for p, m in zip(plus, minus)], [2.0 * q for q in none])
+    estimate, share = supported_share(l0, lp, lm, slope_error, curvature_error)
+    return DetailCheck(l0, lp, lm, lm - lp, slope_error, lp + lm - 2.0 * l0, curvature_error, estimate, share)
+
+
+def region_pixels(problem, judge, fp, labels: np.ndarray) -> list:
+    """(H, W) int per view of ``judge``: the region of ``labels`` (a partition's grid) that each pixel's centre sees
+    on the shapes carrying ``fp``, -1 where it sees none of them."""
+    from .views import pixel_texels, shapes_for_key
+
+    shapes = shapes_for_key(problem.scene, fp.key)
+    flat = np.asarray(labels).ravel()
+    out = []
+    for sensor, _, _ in judge.views:
+        texel = pixel_texels(problem.scene, sensor, shapes, labels.shape)
+        out.append(np.where(texel >= 0, flat[np.maximum(texel, 0)], -1))
+    return out
 
 
 def supported_share(none: float, plus: float, minus: float, slope_error: float,
@@ -111,12 +144,11 @@ def within_range(base, detail, lo: float, hi: float) -> np.ndarray:
     return np.sign(detail) * np.minimum(np.abs(detail), np.maximum(room, 0.0))
 
 
-def check_spreads(problem, judge, chosen: dict, best: list, best_loss: float, dof: int, answers: dict,
-                  sigma: dict) -> tuple[dict, dict]:
+def check_spreads(problem, judge, chosen: dict, best: list, answers: dict, sigma: dict) -> tuple[dict, dict]:
     """(chosen, {key: DetailCheck}): each map answered by a model of ``CHECKED_MODELS`` whose sigma holds a
-    "model_spread" term has that term kept at the share of the map's detail the views support (module docstring).
-    ``chosen`` {key: Candidate}, ``best`` its squared residuals and ``best_loss`` its loss on ``judge`` at ``dof``
-    degrees of freedom; ``answers`` and ``sigma`` {key: array}: the fitted maps and their sigmas."""
+    "model_spread" term has that term kept at the share of the map's detail the views support (module docstring),
+    a region model's region by region. ``chosen`` {key: Candidate}, ``best`` its squared residuals on ``judge``;
+    ``answers`` and ``sigma`` {key: array}: the fitted maps and their sigmas."""
     checks = {}
     for fp in problem.fitted:
         pick = chosen.get(fp.key)
@@ -138,15 +170,27 @@ def check_spreads(problem, judge, chosen: dict, best: list, best_loss: float, do
         for sign in (1.0, -1.0):
             trial = {key: c.answer for key, c in chosen.items()}
             trial[fp.key] = base + sign * detail
-            squared = judge.residuals(trial)
-            trials.append((squared, judge.loss(squared, dof)))
-        (plus_sq, plus), (minus_sq, minus) = trials
-        slope_error = judge.standard_error(minus_sq, plus_sq)
-        curvature_error = judge.standard_error([p + m for p, m in zip(plus_sq, minus_sq)], [2.0 * b for b in best])
-        estimate, share = supported_share(best_loss, plus, minus, slope_error, curvature_error)
-        checks[fp.key] = DetailCheck(best_loss, plus, minus, minus - plus, slope_error, plus + minus - 2.0 * best_loss,
-                                     curvature_error, estimate, share)
-        if share < 1.0:
+            trials.append(judge.residuals(trial))
+        plus_sq, minus_sq = trials
+        check = quadratic(judge, best, plus_sq, minus_sq)
+        share = np.full(np.shape(pick.sigma), check.share)
+        if pick.model == "regions" and pick.regions is not None:
+            # Each region on the pixels that see it: a region whose spread is the truth's and one whose spread is
+            # its map's error, measured together, would each get the other's share.
+            labels = pick.regions.partition.labels
+            pixels = region_pixels(problem, judge, fp, labels)
+            check.regions = []
+            per_region = np.empty((pick.regions.partition.count, 1))
+            for region in range(per_region.shape[0]):
+                masks = [p == region for p in pixels]
+                seen = int(sum(m.sum() for m in masks))
+                one = quadratic(judge, best, plus_sq, minus_sq, masks) if seen else None
+                per_region[region] = one.share if one is not None else 1.0
+                check.regions.append({"share": float(per_region[region, 0]), "pixels": seen,
+                                      "estimate": None if one is None else one.estimate})
+            share = np.broadcast_to(pick.regions.painted(per_region, check.share), np.shape(pick.sigma))
+        checks[fp.key] = check
+        if np.any(share < 1.0):
             # The truth's share of the detail's whole variance (its noise included: the share is of the detail as
             # the map holds it), never more than the spread it replaces.
             kept = np.minimum(spread, share * raw)
@@ -156,5 +200,5 @@ def check_spreads(problem, judge, chosen: dict, best: list, best_loss: float, do
     return chosen, checks
 
 
-__all__ = ["check_spreads", "supported_share", "detail_of", "within_range", "DetailCheck", "DETAIL_CHECK",
-           "SEEN_ERRORS"]
+__all__ = ["check_spreads", "supported_share", "detail_of", "within_range", "quadratic", "region_pixels",
+           "DetailCheck", "DETAIL_CHECK", "SEEN_ERRORS"]

@@ -422,7 +422,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     detail_checks = {}
     if detail_support.DETAIL_CHECK:  # read here, so that a reanalysis can turn it off
         begin("detail check")
-        chosen, detail_checks = check_spreads(problem, judge, chosen, best, best_loss, dof(chosen), answers, sigma)
+        chosen, detail_checks = check_spreads(problem, judge, chosen, best, answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
     ambiguous = {}

@@ -416,30 +416,48 @@ def load_targets(config, scene_up=(0, 1, 0)) -> tuple[list, list, list, list]:
 
 
 # ---------------------------------------------------------------- observation
+def _first_hits(scene, sensor, shapes, jitter: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(uv (N, 2), hit (N,) bool) of the ``jitter``² samples of every pixel of ``sensor``, pixel by pixel in
+    row-major order: the UV of the first surface each one meets, and whether that surface is one of ``shapes``."""
+    pointers = [mi.ShapePtr(s) for s in shapes]
+    w, h = (int(v) for v in sensor.film().size())
+    n = w * h * jitter * jitter
+    idx = dr.arange(mi.UInt32, n)
+    sub = idx % (jitter * jitter)
+    pix = idx // (jitter * jitter)
+    ox = (mi.Float(sub % jitter) + 0.5) / jitter
+    oy = (mi.Float(sub // jitter) + 0.5) / jitter
+    pos = mi.Point2f((mi.Float(pix % w) + ox) / w, (mi.Float(pix // w) + oy) / h)
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+    si = scene.ray_intersect(ray)
+    hit = si.is_valid()
+    mask = mi.Bool(False)
+    for p in pointers:
+        mask |= dr.eq(si.shape, p) if hasattr(dr, "eq") else (si.shape == p)
+    hit &= mask
+    return np.stack([si.uv.x.numpy(), si.uv.y.numpy()], -1), hit.numpy()
+
+
 def uv_observations(scene, sensors, shapes, jitter: int = 1) -> np.ndarray:
     """UVs (N, 2) in [0, 1) of the pixel samples (``jitter``² per pixel) that hit ``shapes`` directly."""
-    pointers = [mi.ShapePtr(s) for s in shapes]
     out = []
     for sensor in sensors:
-        w, h = (int(v) for v in sensor.film().size())
-        n = w * h * jitter * jitter
-        idx = dr.arange(mi.UInt32, n)
-        sub = idx % (jitter * jitter)
-        pix = idx // (jitter * jitter)
-        ox = (mi.Float(sub % jitter) + 0.5) / jitter
-        oy = (mi.Float(sub // jitter) + 0.5) / jitter
-        pos = mi.Point2f((mi.Float(pix % w) + ox) / w, (mi.Float(pix // w) + oy) / h)
-        ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
-        si = scene.ray_intersect(ray)
-        hit = si.is_valid()
-        mask = mi.Bool(False)
-        for p in pointers:
-            mask |= dr.eq(si.shape, p) if hasattr(dr, "eq") else (si.shape == p)
-        hit &= mask
-        uv = np.stack([si.uv.x.numpy(), si.uv.y.numpy()], -1)[hit.numpy()]
-        out.append(uv)
+        uv, hit = _first_hits(scene, sensor, shapes, jitter)
+        out.append(uv[hit])
     uv = np.concatenate(out) if out else np.zeros((0, 2))
     return np.mod(uv, 1.0)
+
+
+def pixel_texels(scene, sensor, shapes, shape) -> np.ndarray:
+    """(H, W) int: for each pixel of ``sensor``, the row-major index of the texel of an (h, w) grid ``shape`` that its
+    centre sees on ``shapes`` (as ``splat_counts`` counts it), or -1 where it sees none of them."""
+    h, w = int(shape[0]), int(shape[1])
+    uv, hit = _first_hits(scene, sensor, shapes)
+    uv = np.mod(uv, 1.0)
+    x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
+    y = np.clip((uv[:, 1] * h).astype(int), 0, h - 1)
+    width, height = (int(v) for v in sensor.film().size())
+    return np.where(hit, y * w + x, -1).reshape(height, width)
 
 
 def splat_counts(uv, shape) -> np.ndarray:
@@ -456,4 +474,4 @@ def splat_counts(uv, shape) -> np.ndarray:
 
 __all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor",
            "render_targets", "load_targets", "read_cameras", "fov_problem", "look_at_problem", "to_world_problem",
-           "uv_observations", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]
+           "uv_observations", "pixel_texels", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]

@@ -92,8 +92,7 @@ def _checked(problem, partition, answer, sigma):
     chosen = {fp.key: pick}
     judge = HeldOutJudge(problem, 16)
     best = judge.residuals({fp.key: pick.answer})
-    checked, records = check_spreads(problem, judge, chosen, best, judge.loss(best, 2), 2, {fp.key: answer},
-                                     {fp.key: sigma})
+    checked, records = check_spreads(problem, judge, chosen, best, {fp.key: answer}, {fp.key: sigma})
     return pick.sigma, checked[fp.key], records[fp.key]
 
 
@@ -110,13 +109,36 @@ def test_a_spread_that_is_the_maps_own_error_is_discounted_by_the_views():
     assert np.mean(np.abs(pick.answer - truth) <= 2 * pick.sigma) >= 0.9
 
 
-def test_a_spread_that_is_the_truths_own_detail_is_kept():
-    """The left half's truth runs from 0.15 to 0.35 across its rows and the map holds it: the views support that
-    detail, and the regions keep its spread in their sigma, which then covers the truth."""
+def test_each_region_keeps_the_share_of_its_own_detail_that_its_pixels_support():
+    """The left half's truth runs from 0.15 to 0.35 across its rows and the map holds it; the right half's is 0.6 and
+    the map holds it plus noise its sigma does not cover. Measured on the pixels that see each region, the left keeps
+    its spread (measured on all pixels together, each half would get the mixture's share, near 1 here), the right
+    has its noise discounted, and the sigma covers the truth."""
     truth = halves(0.25, 0.6, 16)
     truth[:, :8, 0] = np.linspace(0.15, 0.35, 16)[:, None]
     problem, partition = _two_region_sphere(truth)
-    before, pick, record = _checked(problem, partition, truth, np.full(truth.shape, 0.01))
-    assert record.share >= 0.8, record
+    mapped = truth.copy()
+    mapped[:, 8:] = np.clip(truth[:, 8:] + np.random.default_rng(0).normal(0.0, 0.1, (16, 8, 1)), 0.0, 1.0)
+    before, pick, record = _checked(problem, partition, mapped, np.full(truth.shape, 0.01))
+    left, right = record.regions
+    assert left["share"] >= 0.8 and right["share"] < 0.6, record.regions
+    assert left["pixels"] > 0 and right["pixels"] > 0
     np.testing.assert_allclose(pick.sigma[:, :8], before[:, :8], rtol=0.1)
-    assert np.mean(np.abs(pick.answer[:, :8, 0] - truth[:, :8, 0]) <= 2 * pick.sigma[:, :8, 0]) >= 0.9
+    assert np.median(pick.sigma[:, 8:]) < 0.8 * np.median(before[:, 8:])
+    assert np.mean(np.abs(pick.answer - truth) <= 2 * pick.sigma) >= 0.9
+    assert record.as_dict()["regions"] == record.regions
+
+
+def test_each_pixels_texel_is_the_one_the_coverage_counts_it_in():
+    from fitting.views import pixel_texels, shapes_for_key, splat_counts, uv_observations
+
+    problem, _ = _two_region_sphere(halves(0.25, 0.6, 16))
+    shapes = shapes_for_key(problem.scene, problem.fitted[0].key)
+    counts = np.zeros(8 * 8)
+    for sensor in problem.sensors:
+        texel = pixel_texels(problem.scene, sensor, shapes, (8, 8))
+        assert texel.shape == tuple(np.shape(problem.targets[0])[:2])
+        counts += np.bincount(texel[texel >= 0], minlength=64)
+    expected = splat_counts(uv_observations(problem.scene, problem.sensors, shapes), (8, 8))
+    assert expected.sum() > 0
+    np.testing.assert_array_equal(counts.reshape(8, 8), expected)
