@@ -419,6 +419,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
                 refitted.update(keys)
+    judged = dict(chosen)  # the picks as the comparisons hold them: the check and the flips replace them
     detail_checks = {}
     if detail_support.DETAIL_CHECK:  # read here, so that a reanalysis can turn it off
         begin("detail check")
@@ -428,7 +429,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     ambiguous = {}
     for fp in problem.fitted:
         widened = widen_for_ambiguity(chosen[fp.key], [c for c in comparisons if c.key == fp.key],
-                                      (fp.mapping.hi - fp.mapping.lo) ** 2 / 12.0)
+                                      (fp.mapping.hi - fp.mapping.lo) ** 2 / 12.0, judged[fp.key])
         if widened is not None:
             chosen[fp.key], ambiguous[fp.key] = widened
     chosen_terms = {key: with_ambiguity(c) for key, c in chosen.items() if c.terms is not None and c.sigma is not None}
@@ -496,9 +497,11 @@ class Comparison:
     label: str
 
 
-def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf):
+def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf,
+                        judged: Candidate | None = None):
     """(the pick with a wider sigma, [labels]) where the views did not tell another candidate apart from it, else
-    None. Not told apart: a candidate judged against the pick whose loss was within ``TOLD_APART`` standard errors
+    None. ``judged``: the candidate as the comparisons judged it, where ``pick`` is it changed since (its sigma
+    narrowed by ``fitting.detail``, a region flipped by ``fitting.flips``); None: ``pick`` itself. Not told apart: a candidate judged against the pick whose loss was within ``TOLD_APART`` standard errors
     of the pick's, or one the pick displaced by less than that. Each texel's variance becomes at least its own
     plus the squared difference to each such candidate's answer: which of them is right the views do not say,
     so the answer may be as far off as they are from each other (Bayesian model averaging's between-model
@@ -510,13 +513,14 @@ def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: floa
     sigma must carry it."""
     if pick.sigma is None:
         return None
+    judged = pick if judged is None else judged
     answer = np.asarray(pick.answer, np.float64)
     variance = np.asarray(pick.sigma, np.float64) ** 2
     widened, labels = variance.copy(), []
     for c in comparisons:
-        if c.incumbent is pick and c.candidate is not pick:  # a challenger the pick kept out
+        if c.incumbent is judged and c.candidate is not judged:  # a challenger the pick kept out
             other, margin, label = c.candidate, c.loss - c.incumbent_loss, c.label
-        elif c.candidate is pick and c.incumbent is not pick:  # the choice the pick displaced
+        elif c.candidate is judged and c.incumbent is not judged:  # the choice the pick displaced
             other, margin, label = c.incumbent, c.incumbent_loss - c.loss, c.incumbent.label
         else:
             continue

@@ -201,3 +201,12 @@ def test_candidates_the_views_do_not_tell_apart_widen_the_chosen_answers_sigma()
     fine = Candidate("regions", halves(0.3, 0.7, 16), np.full((16, 16, 1), 0.02), 2, "base colour (2)")
     widened, _ = widen_for_ambiguity(pick, [Comparison("k", fine, 1.001, pick, 1.000, 0.002, fine.label)])
     np.testing.assert_allclose(widened.sigma[:, 4:, 0], np.sqrt(0.01 ** 2 + 0.2 ** 2))
+    # The pick changed after it was judged (a narrower sigma, a region flipped: a new candidate): still widened, from
+    # its own sigma, when the candidate as judged is named.
+    from dataclasses import replace
+
+    changed = replace(pick, sigma=np.full(answer.shape, 0.005))
+    assert widen_for_ambiguity(changed, [close]) is None, "not the candidate the comparison judged"
+    widened, labels = widen_for_ambiguity(changed, [close], prior_variance=1 / 12, judged=pick)
+    assert labels == ["regions: base colour (2)"]
+    np.testing.assert_allclose(widened.sigma[:, 4:, 0], np.sqrt(0.005 ** 2 + 0.2 ** 2))
