@@ -176,7 +176,7 @@ def check_spreads(problem, judge, chosen: dict, best: list, answers: dict, sigma
         share = np.full(np.shape(pick.sigma), check.share)
         if pick.model == "regions" and pick.regions is not None:
             # Each region on the pixels that see it: a region whose spread is the truth's and one whose spread is
-            # its map's error, measured together, would each get the other's share.
+            # its map's error, measured together, would each get the mixture's share.
             labels = pick.regions.partition.labels
             pixels = region_pixels(problem, judge, fp, labels)
             check.regions = []

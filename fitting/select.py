@@ -48,7 +48,6 @@ import numpy as np
 
 from . import detail as detail_support
 from .coarse import coarser_map, coarser_shapes
-from .detail import check_spreads
 from .flips import try_flips
 from .params import surface_of
 from .progress import no_stages
@@ -423,7 +422,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     detail_checks = {}
     if detail_support.DETAIL_CHECK:  # read here, so that a reanalysis can turn it off
         begin("detail check")
-        chosen, detail_checks = check_spreads(problem, judge, chosen, best, answers, sigma)
+        chosen, detail_checks = detail_support.check_spreads(problem, judge, chosen, best, answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
     ambiguous = {}
@@ -500,9 +499,10 @@ class Comparison:
 def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf,
                         judged: Candidate | None = None):
     """(the pick with a wider sigma, [labels]) where the views did not tell another candidate apart from it, else
-    None. ``judged``: the candidate as the comparisons judged it, where ``pick`` is it changed since (its sigma
-    narrowed by ``fitting.detail``, a region flipped by ``fitting.flips``); None: ``pick`` itself. Not told apart: a candidate judged against the pick whose loss was within ``TOLD_APART`` standard errors
-    of the pick's, or one the pick displaced by less than that. Each texel's variance becomes at least its own
+    None. ``judged``: the candidate as the comparisons judged it, where ``pick`` has changed since (its sigma
+    narrowed by ``fitting.detail``, a region flipped by ``fitting.flips``); None: ``pick`` itself. Not told apart: a
+    candidate judged against the pick whose loss was within ``TOLD_APART`` standard errors of the pick's, or one the
+    pick displaced by less than that. Each texel's variance becomes at least its own
     plus the squared difference to each such candidate's answer: which of them is right the views do not say,
     so the answer may be as far off as they are from each other (Bayesian model averaging's between-model
     spread, here its largest term). Capped at the prior's variance (the range's spread), as every sigma is.
