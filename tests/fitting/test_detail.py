@@ -122,6 +122,7 @@ def test_each_region_keeps_the_share_of_its_own_detail_that_its_pixels_support()
     before, pick, record = _checked(problem, partition, mapped, np.full(truth.shape, 0.01))
     left, right = record.regions
     assert left["share"] >= 0.8 and right["share"] < 0.6, record.regions
+    assert record.share >= 0.8, "pooled, the right half's noise would have kept its spread too"
     assert left["pixels"] > 0 and right["pixels"] > 0
     np.testing.assert_allclose(pick.sigma[:, :8], before[:, :8], rtol=0.1)
     assert np.median(pick.sigma[:, 8:]) < 0.8 * np.median(before[:, 8:])
