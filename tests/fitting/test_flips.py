@@ -90,3 +90,26 @@ def test_where_a_metal_and_a_dielectric_render_alike_the_start_is_kept_and_the_s
         assert np.all(np.abs(answer[inner] - end) <= 2 * sigma[inner])
     np.testing.assert_allclose(answer[inner], 0.5)
     np.testing.assert_allclose(answer[~held], 0.0)
+
+
+def test_the_picks_the_flips_relabel_are_still_widened_by_the_candidates_not_told_apart(monkeypatch):
+    """The flips hand back relabelled copies of the metallic and base-colour picks; the widening for the candidates
+    the views did not tell apart must still find them as judged (it once looked for the copies, and no joint fit's
+    metallic or base colour was ever widened). Every comparison is counted as not told apart here, so that the
+    widening's plumbing is what is tested, not how close this scene's candidates come."""
+    import fitting.select as select
+
+    scene, colour = _two_colour_dielectric()
+    problem = Problem.build(make_config(scene, ["base_color", "metallic"], res=24, views=4, iterations=1))
+    keys = {fp.name: fp.key for fp in problem.fitted}
+    rng = np.random.default_rng(2)
+    answers = {keys["metallic"]: np.clip(rng.normal(0.05, 0.03, (8, 8, 1)), 0.0, 1.0),
+               keys["base_color"]: np.clip(colour + rng.normal(0.0, 0.02, colour.shape), 0.0, 1.0)}
+    sigma = {key: np.full(value.shape, 0.02) for key, value in answers.items()}
+    monkeypatch.setattr(select, "TOLD_APART", 1e12)
+    _, report, sigmas, _ = select.select_models(problem, answers, sigma, 16)
+    assert "flips" in report["metallic"], "the flips judged this pair (and relabelled its picks)"
+    for name in ("metallic", "base_color"):
+        assert report[name].get("not_told_apart"), (name, report[name])
+        assert np.all(sigmas[keys[name]] >= 0.02 - 1e-9)
+        assert np.any(sigmas[keys[name]] > 0.02 + 1e-6)
