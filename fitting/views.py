@@ -448,30 +448,30 @@ def uv_observations(scene, sensors, shapes, jitter: int = 1) -> np.ndarray:
     return np.mod(uv, 1.0)
 
 
+def texel_of(uv, shape) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of the texel of an (h, w) grid ``shape`` that each UV (N, 2) in [0, 1) falls in."""
+    h, w = int(shape[0]), int(shape[1])
+    return np.clip((uv[:, 1] * h).astype(int), 0, h - 1), np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
+
+
 def pixel_texels(scene, sensor, shapes, shape) -> np.ndarray:
     """(H, W) int: for each pixel of ``sensor``, the row-major index of the texel of an (h, w) grid ``shape`` that its
     centre sees on ``shapes`` (as ``splat_counts`` counts it), or -1 where it sees none of them."""
-    h, w = int(shape[0]), int(shape[1])
     uv, hit = _first_hits(scene, sensor, shapes)
-    uv = np.mod(uv, 1.0)
-    x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
-    y = np.clip((uv[:, 1] * h).astype(int), 0, h - 1)
+    y, x = texel_of(np.mod(uv, 1.0), shape)
     width, height = (int(v) for v in sensor.film().size())
-    return np.where(hit, y * w + x, -1).reshape(height, width)
+    return np.where(hit, y * int(shape[1]) + x, -1).reshape(height, width)
 
 
 def splat_counts(uv, shape) -> np.ndarray:
     """Pixel observations per texel of an (h, w) map: each UV sample counts for the texel it falls in."""
-    h, w = int(shape[0]), int(shape[1])
-    counts = np.zeros((h, w))
+    counts = np.zeros((int(shape[0]), int(shape[1])))
     if len(uv) == 0:
         return counts
-    x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
-    y = np.clip((uv[:, 1] * h).astype(int), 0, h - 1)
-    np.add.at(counts, (y, x), 1.0)
+    np.add.at(counts, texel_of(uv, shape), 1.0)
     return counts
 
 
 __all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor",
            "render_targets", "load_targets", "read_cameras", "fov_problem", "look_at_problem", "to_world_problem",
-           "uv_observations", "pixel_texels", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]
+           "uv_observations", "pixel_texels", "texel_of", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]
