@@ -127,10 +127,7 @@ def detail_of(pick, answer, sigma, lo: float, hi: float) -> tuple[np.ndarray, np
     per_region = np.where(total > 0, (weight * deviation[:, None, :] ** 2).sum(axis=0) / np.maximum(total, 1e-300),
                           0.0)
     target = np.shape(pick.answer)
-    if regions is not None:
-        raw = regions.painted(per_region, 0.0)
-    else:
-        raw = np.broadcast_to(per_region[0], target)
+    raw = regions.painted(per_region, 0.0) if regions is not None else per_region[0]
     deviation = deviation.reshape(answer.shape)
     if target[:2] != answer.shape[:2]:
         deviation = resize(deviation, target[:2]).reshape(target)
