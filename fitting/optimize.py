@@ -66,7 +66,7 @@ from .polish import polish_constants, polished_keys
 from .problem import Problem
 from .progress import AnalysisStages
 from .regions import partitions
-from .release import choose_released
+from .release import choose_released, other_versions
 from .resample import level_for
 from .select import select_models
 from . import uncertainty
@@ -173,6 +173,7 @@ class FitRun:
         #: on with the decay on the very views and seeds of the released one; and the views' choice between the
         #: two branches' maps, by parameter name (filled by ``analyse``).
         self.decayed, self.release = None, {}
+        self.other_versions = {}  # key -> release.OtherVersion: the version of a map the views did not tell apart
         #: {name: record}: the Gauss-Newton polish of each fitted constant after the last step (fitting/polish.py)
         self.polish = {}
 
@@ -244,11 +245,14 @@ class FitRun:
 
     def released_estimates(self) -> dict:
         """The answers the analysis starts from: each map decayed or released, as the views prefer
-        (fitting/release.py; the choice goes into ``self.release``)."""
+        (fitting/release.py; the choice goes into ``self.release``, the version not kept where the views did not
+        tell it apart into ``self.other_versions``)."""
         estimates = self.answers()
         if self.decayed is not None:
             decayed = {fp.key: self.decayed.estimate(fp.key) for fp in self._releasable()}
-            estimates, self.release = choose_released(self.problem, estimates, decayed, self.judge_spp)
+            released = estimates
+            estimates, self.release = choose_released(self.problem, released, decayed, self.judge_spp)
+            self.other_versions = other_versions(self.problem, released, decayed, self.release)
         return estimates
 
     def analyse(self):
@@ -287,7 +291,7 @@ class FitRun:
             refit_with={"loss_fn": self.loss_fn, "spp": judge_spp, "seed": self.settings.seed,
                         "lr": self.settings.constant_lr, "frozen": FROZEN},
             whole_variance=found.coupled_whole_variance(), terms=found.terms, constant_terms=found.constant_terms,
-            offered=offered, begin=stages.begin)
+            offered=offered, other_versions=self.other_versions, begin=stages.begin)
         if uncertainty.REGION_DISTANCE:  # read here, so that a reanalysis can turn it off
             stages.begin("region distance")
             sigmas, terms = self._with_region_distance(chosen, selection, sigmas, terms, offered,

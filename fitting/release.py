@@ -20,6 +20,12 @@ trade between maps: a released map that renders 1-2 % better was measured furthe
 ``fit.analysis = false`` nothing chooses and the maps are the released ones; a later ``--resume`` with the
 analysis on chooses.
 
+Where the version kept does not render better than the other by ``select.TOLD_APART`` standard errors (the decayed
+map kept on a tie, or beaten by less than the margin), the views have not told the two apart, and the other is
+as good an answer: ``other_versions`` hands it to the model selection, which widens the map's sigma by their
+difference as it does for any candidate it could not tell apart (``select.widen_for_ambiguity``). Measured on
+the WaterBottle fits (docs/fitting.md, "The release's other version, not told apart").
+
 Measured (docs/fitting.md, "The decay released for the end"). A first version kept only the decayed maps of the
 release's moment, not a branch carried to the end: the metalness sphere went 0.202 -> 0.115 at 120 s, but in a
 short fit the maps kept aside were less converged than the decayed fit's end would have been (a 40-step
@@ -30,6 +36,8 @@ within 1.2 % of it; then on the corpus's seven other cases, and it became the de
 release made the default").
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -42,6 +50,21 @@ from .select import OVERRULE_MARGIN, HeldOutJudge, fitted_degrees_of_freedom
 #: WaterBottle's released roughness (1.2 % better) and ``bump_joint``'s released reflectance (1.7 %), both further
 #: from their truth (docs/fitting.md, "The decay released for the end").
 RELEASE_MARGIN = OVERRULE_MARGIN
+#: The version of a map not kept widens its sigma where the views did not tell it apart (read at each analysis, so
+#: that a reanalysis can turn it off).
+OTHER_VERSION_AMBIGUITY = True
+
+
+@dataclass
+class OtherVersion:
+    """A map's version the release did not keep: its ``answer`` (physical), its loss and the kept one's (one
+    configuration apart), the standard error of their difference, and what it is (``label``)."""
+
+    answer: np.ndarray
+    loss: float
+    kept_loss: float
+    error: float
+    label: str
 
 
 def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[dict, dict]:
@@ -70,4 +93,26 @@ def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[d
     return chosen, record
 
 
-__all__ = ["choose_released", "RELEASE_MARGIN"]
+def other_versions(problem, released: dict, decayed: dict, record: dict) -> dict:
+    """{key: OtherVersion} of each map whose version not kept (``record``, from ``choose_released``) the views
+    did not tell apart from the kept one: its loss within ``select.TOLD_APART`` standard errors of the kept one's,
+    or below it. Empty where ``OTHER_VERSION_AMBIGUITY`` is off."""
+    if not OTHER_VERSION_AMBIGUITY:
+        return {}
+    found = {}
+    for fp in problem.fitted:
+        entry = record.get(fp.name)
+        if entry is None or fp.key not in released or fp.key not in decayed:
+            continue
+        kept_decayed = entry["kept"] == "decayed"
+        loss, kept_loss = ((entry["loss_released"], entry["loss_decayed"]) if kept_decayed else
+                           (entry["loss_decayed"], entry["loss_released"]))
+        if loss - kept_loss > select.TOLD_APART * entry["standard_error"]:
+            continue
+        other = released[fp.key] if kept_decayed else decayed[fp.key]
+        found[fp.key] = OtherVersion(np.asarray(other, np.float64), loss, kept_loss, entry["standard_error"],
+                                     "map: released" if kept_decayed else "map: decayed")
+    return found
+
+
+__all__ = ["choose_released", "other_versions", "OtherVersion", "RELEASE_MARGIN", "OTHER_VERSION_AMBIGUITY"]

@@ -296,7 +296,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                   value_sigma: dict | None = None, refit_with: dict | None = None,
                   whole_variance: dict | None = None, terms: dict | None = None,
                   constant_terms: dict | None = None, offered: dict | None = None,
-                  begin=no_stages) -> tuple[dict, dict, dict, dict]:
+                  other_versions: dict | None = None, begin=no_stages) -> tuple[dict, dict, dict, dict]:
     """(chosen answers {key: physical}, report {name: {"model", "evidence": {candidate: loss}, ...}},
     sigma {key: array} of the chosen answers, {key: {term: variance}} what those sigmas are made of).
 
@@ -311,7 +311,10 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     ``constant_sigma``); ``refit_with`` {"loss_fn", "spp", "seed", "lr"}: refit the chosen models of few degrees
     of freedom on the fitted views (``fitting.refine``), kept where the judge finds them no worse. Last, each region
     of a metallic-roughness material has its other explanation judged (``fitting.flips``). ``offered`` {key:
-    [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``). ``begin(name)``: called
+    [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``). ``other_versions``
+    {key: ``fitting.release.OtherVersion``}: a map's version the release did not keep, which the views did not tell
+    apart from the kept one: where the map itself is chosen, it widens its sigma as a candidate not told apart
+    does (its loss and standard error are the release's). ``begin(name)``: called
     as each part begins ("candidates", "refit", "detail check", "flips"; ``fitting.progress.AnalysisStages.begin``)."""
     begin("candidates")
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
@@ -425,6 +428,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         chosen, detail_checks = detail_support.check_spreads(problem, judge, chosen, best, answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
+    for key, other in (other_versions or {}).items():
+        if key in judged and judged[key] is options[key][0]:  # the map itself chosen: its other version is one too
+            comparisons.append(release_comparison(key, chosen[key], judged[key], other))
     ambiguous = {}
     for fp in problem.fitted:
         widened = widen_for_ambiguity(chosen[fp.key], [c for c in comparisons if c.key == fp.key],
@@ -496,6 +502,17 @@ class Comparison:
     label: str
 
 
+def release_comparison(key: str, pick: Candidate, judged: Candidate, other) -> Comparison:
+    """The release's comparison of a map's two versions (``other``: ``fitting.release.OtherVersion``) as one of the
+    selection's, the map as ``judged`` its incumbent: the other version's answer moved by what the map's answer
+    moved since it was judged (a region the flips relabelled), so that its difference to ``pick`` is the two
+    versions' own."""
+    answer = np.asarray(pick.answer, np.float64) + (np.asarray(other.answer, np.float64).reshape(judged.answer.shape)
+                                                    - np.asarray(judged.answer, np.float64))
+    candidate = replace(judged, answer=answer, sigma=None, terms=None, detail=other.label.partition(": ")[2])
+    return Comparison(key, candidate, other.loss, judged, other.kept_loss, other.error, other.label)
+
+
 def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf,
                         judged: Candidate | None = None):
     """(the pick with a wider sigma, [labels]) where the views did not tell another candidate apart from it, else
@@ -556,5 +573,6 @@ def fill_unseen(fp, pick: Candidate, options: list):
 
 
 __all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
-           "AT_END", "with_ambiguity", "Comparison", "TOLD_APART", "information_weighted_constant", "HeldOutJudge",
-           "NO_EVIDENCE", "relief_partners", "Candidate", "candidates_for", "ORDER"]
+           "AT_END", "with_ambiguity", "Comparison", "release_comparison", "TOLD_APART",
+           "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners", "Candidate",
+           "candidates_for", "ORDER"]

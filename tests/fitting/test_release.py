@@ -82,3 +82,95 @@ def test_the_views_keep_the_released_map_only_where_it_renders_better():
     assert kept(noisy, truth) == "decayed"
     # The same map both ways: a tie keeps the decayed one.
     assert kept(truth, truth) == "decayed"
+
+
+def test_the_version_not_kept_is_handed_on_where_the_views_did_not_tell_it_apart():
+    """``other_versions``: the release's other version of a map, where its loss is within ``select.TOLD_APART``
+    standard errors of the kept one's or below it (the decayed map kept on a tie, or beaten by less than the
+    margin); none where the kept one renders better by more, and none with ``OTHER_VERSION_AMBIGUITY`` off."""
+    from types import SimpleNamespace
+
+    from fitting import release
+    from fitting.select import TOLD_APART
+
+    fp = SimpleNamespace(key="k", name="roughness")
+    problem = SimpleNamespace(fitted=[fp])
+    released, decayed = {"k": np.full((4, 4, 1), 0.4)}, {"k": np.full((4, 4, 1), 0.3)}
+
+    def record(kept, loss_released, loss_decayed, error=0.01):
+        return {"roughness": {"kept": kept, "loss_released": loss_released, "loss_decayed": loss_decayed,
+                              "standard_error": error}}
+
+    # The decayed map kept though the released one renders better by less than the margin: the released is one.
+    found = release.other_versions(problem, released, decayed, record("decayed", 0.97, 1.0))
+    assert list(found) == ["k"] and found["k"].label == "map: released"
+    np.testing.assert_array_equal(found["k"].answer, released["k"])
+    assert (found["k"].loss, found["k"].kept_loss, found["k"].error) == (0.97, 1.0, 0.01)
+    # Worse by less than TOLD_APART standard errors: not told apart either.
+    assert "k" in release.other_versions(problem, released, decayed, record("decayed", 1.0 + 0.9 * TOLD_APART * 0.01,
+                                                                           1.0))
+    # Worse by more: told apart, nothing handed on.
+    assert release.other_versions(problem, released, decayed, record("decayed", 1.0 + 1.5 * TOLD_APART * 0.01,
+                                                                     1.0)) == {}
+    # The released map kept by two standard errors and the margin: the decayed one is told apart.
+    assert release.other_versions(problem, released, decayed, record("released", 0.9, 1.0)) == {}
+    saved = release.OTHER_VERSION_AMBIGUITY
+    try:
+        release.OTHER_VERSION_AMBIGUITY = False
+        assert release.other_versions(problem, released, decayed, record("decayed", 0.97, 1.0)) == {}
+    finally:
+        release.OTHER_VERSION_AMBIGUITY = saved
+
+
+def test_a_chosen_map_is_widened_by_its_other_version_and_only_by_the_versions_own_difference():
+    """``select.release_comparison``: the other version, as a comparison with the map as judged its incumbent,
+    widens the chosen map's sigma by the two versions' difference texel by texel; where the map's answer moved
+    after it was judged (a region the flips relabelled), the difference is still the versions', not the flip's."""
+    from dataclasses import replace
+
+    from fitting.release import OtherVersion
+    from fitting.select import Candidate, release_comparison, widen_for_ambiguity
+
+    kept = np.full((4, 4, 1), 0.3)
+    judged = Candidate("map", kept, np.full(kept.shape, 0.01), kept.size, resolution=(4, 4))
+    version = kept.copy()
+    version[:, 2:] = 0.35  # the released map differs on the right half
+    other = OtherVersion(version, 0.999, 1.0, 0.002, "map: released")
+    widened, labels = widen_for_ambiguity(judged, [release_comparison("k", judged, judged, other)], 1 / 12)
+    assert labels == ["map: released"]
+    np.testing.assert_allclose(widened.sigma[:, :2, 0], 0.01)
+    np.testing.assert_allclose(widened.sigma[:, 2:, 0], np.hypot(0.01, 0.05))
+    assert np.array_equal(widened.answer, kept), "the answer stays the kept version"
+    # The top row relabelled after the judging: its answer moved by 0.5, its widening is still the versions' own.
+    flipped_answer = kept.copy()
+    flipped_answer[0] = 0.8
+    pick = replace(judged, answer=flipped_answer)
+    widened, _ = widen_for_ambiguity(pick, [release_comparison("k", pick, judged, other)], 1 / 12, judged)
+    np.testing.assert_allclose(widened.sigma[0, 2:, 0], np.hypot(0.01, 0.05))
+    np.testing.assert_allclose(widened.sigma[0, :2, 0], 0.01)
+
+
+def test_through_the_selection_a_chosen_map_carries_its_other_version_in_its_sigma():
+    """``select_models(other_versions=...)``: the stripes answered by their own map (which the views choose over
+    every simpler model), with a released version the views did not tell apart: the map's sigma covers the
+    versions' difference and the report names the version; without it, the sigma is the map's own."""
+    from fitting import select
+    from fitting.problem import Problem
+    from fitting.release import OtherVersion
+    from fitting.resample import resize
+
+    config = make_config(sphere_scene(stripes()), ["roughness"], res=24, views=3, start_resolution=8,
+                         max_resolution=8)
+    problem = Problem.build(config)
+    fp = problem.fitted[0]
+    truth = resize(np.asarray(fp.truth, np.float64).reshape(16, 16, 1), (8, 8))
+    answers, sigma = {fp.key: truth}, {fp.key: np.full(truth.shape, 0.01)}
+    version = np.clip(truth + 0.04, 0.0, 1.0)
+    other = {fp.key: OtherVersion(version, 1.0, 1.0, 1e-3, "map: released")}
+    _, report, sigmas, terms = select.select_models(problem, answers, sigma, 16, other_versions=other)
+    assert report["roughness"]["model"] == "map", report["roughness"]
+    assert "map: released" in report["roughness"]["not_told_apart"]
+    np.testing.assert_allclose(sigmas[fp.key], np.hypot(0.01, version - truth), rtol=1e-6)
+    _, plain, plain_sigmas, _ = select.select_models(problem, answers, sigma, 16)
+    assert "map: released" not in plain["roughness"].get("not_told_apart", [])
+    assert np.all(plain_sigmas[fp.key] < sigmas[fp.key] - 0.03)
