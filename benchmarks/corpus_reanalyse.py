@@ -70,7 +70,8 @@ def reanalyse(name: str, fits: Path, work: Path, seconds: float, steps: int | No
     t0 = time.perf_counter()
     result = fit(config_from_dict(case_table(case(name), seconds, steps, method)), target, resume=True)
     return {"before": figures(before), "after": figures(result.report), "iterations": result.report["iterations"],
-            "analysis_seconds": result.report.get("analysis_seconds"), "wall_seconds": time.perf_counter() - t0}
+            "analysis_seconds": result.report.get("analysis_seconds"), "wall_seconds": time.perf_counter() - t0,
+            "analysis_error": result.report.get("analysis_error")}
 
 
 def main(argv=None) -> int:
@@ -96,10 +97,14 @@ def main(argv=None) -> int:
     args.results.mkdir(parents=True, exist_ok=True)
     record = {"benchmark": "corpus_reanalyse", "command": " ".join(sys.argv), "machine": platform.processor() or
               platform.machine(), "changed": changed, **({"method_options": method} if method else {}), "cases": {}}
+    failed = []
     for name in args.cases.split(","):
         done = record["cases"][name] = reanalyse(name, args.fits, args.results / "out", args.seconds, args.steps,
                                                    method)
         print(f"\n== {name} ({done['iterations']} steps; analysis {done['analysis_seconds']:.0f} s)")
+        if done["analysis_error"]:  # the figures after are the fit's estimates, not a reanalysis: say so first
+            failed.append(name)
+            print(f"  the analysis failed: {done['analysis_error']}")
         for pname, after in done["after"].items():
             before = done["before"].get(pname, {})
             cells = "  ".join(f"{k}: {before.get(k)!s:.6} -> {after.get(k)!s:.6}" for k in FIGURES
@@ -109,6 +114,9 @@ def main(argv=None) -> int:
             print(f"  {pname}: {cells}" + (f"  not identifiable by: {wide}" if wide else ""))
     (args.results / "reanalysed.json").write_text(json.dumps(record, indent=2))
     print(f"\nwrote {args.results / 'reanalysed.json'}")
+    if failed:
+        print(f"pbrfit: error: the analysis failed on {', '.join(failed)} (see each case's errors.log)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -550,6 +550,7 @@ class FitRun:
                 "held_out_views": len(self.problem.held_sensors), "held_out_psnr": held_psnr, "params": per,
                 "level_changes": state.level_changes, "warnings": warnings,
                 "analysis_seconds": self.analysis_seconds, "analysis_stages": self.analysis_stages,
+                "analysis_error": self.analysis_error,
                 "compile_seconds": self.compile_seconds,
                 "colour_start": self.colour_start,
                 "machine": f"{os.cpu_count()}-core CPU, {mi.variant()}",

@@ -67,6 +67,7 @@ def test_an_analysis_that_fails_keeps_the_fits_maps_and_logs_where_it_failed(tmp
     assert result.status == "completed"
     line = next(w for w in result.report["warnings"] if "model selection failed" in w)
     assert "a bug in the analysis" in line and str(out / "errors.log") in line
+    assert result.report["analysis_error"] == line, "the failure in its own field too, for a script to read"
     assert "Traceback" in (out / "errors.log").read_text()
     assert (out / "maps" / "roughness.exr").exists() and not (out / "uncertainty").exists()
 
