@@ -80,6 +80,10 @@ def main(argv=None) -> int:
     parser.add_argument("--case", required=True, help="the corpus case's name (its folder under --fits)")
     parser.add_argument("--steps", type=int, required=True, help="the step count the fit ran with (its report's)")
     parser.add_argument("--results", type=Path, default=Path("truth_loss"))
+    parser.add_argument("--unbiased", action="store_true",
+                        help="judge by the product of two independent renders' residuals (the squared error of the "
+                             "render's expectation: a squared residual also holds the render's own variance, which "
+                             "changes with the parameters; fitting.select.HeldOutJudge)")
     args = parser.parse_args(argv)
     from fitting.select import HeldOutJudge, fitted_degrees_of_freedom
 
@@ -87,11 +91,11 @@ def main(argv=None) -> int:
     problem, answers, spp = load_fit(args.case, folder, args.steps)
     from fitting.optimize import JUDGE_MIN_SPP, JUDGE_SPP_FACTOR
 
-    judge = HeldOutJudge(problem, max(JUDGE_MIN_SPP, JUDGE_SPP_FACTOR * spp))
+    judge = HeldOutJudge(problem, max(JUDGE_MIN_SPP, JUDGE_SPP_FACTOR * spp), unbiased=args.unbiased)
     dof = fitted_degrees_of_freedom(problem, answers)
     base = judge.residuals(answers)
     base_loss = judge.loss(base, dof)
-    record = {"benchmark": "truth_loss", "command": " ".join(sys.argv), "case": args.case,
+    record = {"benchmark": "truth_loss", "command": " ".join(sys.argv), "case": args.case, "unbiased": args.unbiased,
               "machine": f"{os.cpu_count()}-core CPU ({platform.machine()}), {mi.variant()}",
               "fit_loss": base_loss, "params": {}}
     print(f"== {args.case}: the fit's loss {base_loss:.6g} (every view, common random numbers)")
@@ -129,7 +133,7 @@ def main(argv=None) -> int:
         print(f"  every map at the truth together ({', '.join(found)}): {abs(100 * (loss - base_loss) / base_loss):.2f}"
               f" % {word} than the fit, {abs(loss - base_loss) / max(error, 1e-300):.1f} standard errors")
     args.results.mkdir(parents=True, exist_ok=True)
-    out = args.results / f"truth_loss_{args.case}.json"
+    out = args.results / f"truth_loss_{args.case}{'_unbiased' if args.unbiased else ''}.json"
     out.write_text(json.dumps(record, indent=2))
     print(f"wrote {out}")
     return 0
