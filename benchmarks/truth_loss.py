@@ -37,8 +37,6 @@ import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from step_check import load_fit  # noqa: E402
-
 #: A texel the uncertainty calls identifiable: sigma at most this share of the range (the report's threshold).
 IDENTIFIABLE = 0.05
 
@@ -87,11 +85,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from fitting.select import HeldOutJudge, fitted_degrees_of_freedom
 
-    folder = args.fits / args.case
-    problem, answers, spp = load_fit(args.case, folder, args.steps)
-    from fitting.optimize import JUDGE_MIN_SPP, JUDGE_SPP_FACTOR
+    from corpus import case_table
+    from fitting import config_from_dict, open_fit
+    from fitting.corpus import case
 
-    judge = HeldOutJudge(problem, max(JUDGE_MIN_SPP, JUDGE_SPP_FACTOR * spp), unbiased=args.unbiased)
+    folder = args.fits / args.case
+    run = open_fit(config_from_dict(case_table(case(args.case), 120, args.steps, None)), folder)
+    problem, answers = run.problem, run.released_estimates()
+    judge = HeldOutJudge(problem, run.judge_spp, unbiased=args.unbiased)  # the model selection's samples
     dof = fitted_degrees_of_freedom(problem, answers)
     base = judge.residuals(answers)
     base_loss = judge.loss(base, dof)
