@@ -58,13 +58,19 @@ OTHER_VERSION_AMBIGUITY = True
 @dataclass
 class OtherVersion:
     """A map's version the release did not keep: its ``answer`` (physical), its loss and the kept one's (one
-    configuration apart), the standard error of their difference, and what it is (``label``)."""
+    configuration apart), the standard error of their difference, and which it is (``version``: "released" or
+    "decayed")."""
 
     answer: np.ndarray
     loss: float
     kept_loss: float
     error: float
-    label: str
+    version: str
+
+    @property
+    def label(self) -> str:
+        """How the report names it among the candidates not told apart (``not_told_apart``)."""
+        return f"map: {self.version}"
 
 
 def choose_released(problem, released: dict, decayed: dict, spp: int) -> tuple[dict, dict]:
@@ -111,7 +117,7 @@ def other_versions(problem, released: dict, decayed: dict, record: dict) -> dict
             continue
         other = released[fp.key] if kept_decayed else decayed[fp.key]
         found[fp.key] = OtherVersion(np.asarray(other, np.float64), loss, kept_loss, entry["standard_error"],
-                                     "map: released" if kept_decayed else "map: decayed")
+                                     "released" if kept_decayed else "decayed")
     return found
 
 

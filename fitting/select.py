@@ -509,7 +509,7 @@ def release_comparison(key: str, pick: Candidate, judged: Candidate, other) -> C
     versions' own."""
     answer = np.asarray(pick.answer, np.float64) + (np.asarray(other.answer, np.float64).reshape(judged.answer.shape)
                                                     - np.asarray(judged.answer, np.float64))
-    candidate = replace(judged, answer=answer, sigma=None, terms=None, detail=other.label.partition(": ")[2])
+    candidate = replace(judged, answer=answer, sigma=None, terms=None, detail=other.version)
     return Comparison(key, candidate, other.loss, judged, other.kept_loss, other.error, other.label)
 
 

@@ -135,7 +135,7 @@ def test_a_chosen_map_is_widened_by_its_other_version_and_only_by_the_versions_o
     judged = Candidate("map", kept, np.full(kept.shape, 0.01), kept.size, resolution=(4, 4))
     version = kept.copy()
     version[:, 2:] = 0.35  # the released map differs on the right half
-    other = OtherVersion(version, 0.999, 1.0, 0.002, "map: released")
+    other = OtherVersion(version, 0.999, 1.0, 0.002, "released")
     widened, labels = widen_for_ambiguity(judged, [release_comparison("k", judged, judged, other)], 1 / 12)
     assert labels == ["map: released"]
     np.testing.assert_allclose(widened.sigma[:, :2, 0], 0.01)
@@ -166,7 +166,7 @@ def test_through_the_selection_a_chosen_map_carries_its_other_version_in_its_sig
     truth = resize(np.asarray(fp.truth, np.float64).reshape(16, 16, 1), (8, 8))
     answers, sigma = {fp.key: truth}, {fp.key: np.full(truth.shape, 0.01)}
     version = np.clip(truth + 0.04, 0.0, 1.0)
-    other = {fp.key: OtherVersion(version, 1.0, 1.0, 1e-3, "map: released")}
+    other = {fp.key: OtherVersion(version, 1.0, 1.0, 1e-3, "released")}
     _, report, sigmas, terms = select.select_models(problem, answers, sigma, 16, other_versions=other)
     assert report["roughness"]["model"] == "map", report["roughness"]
     assert "map: released" in report["roughness"]["not_told_apart"]
