@@ -42,8 +42,9 @@ IDENTIFIABLE = 0.05
 
 
 def trials(problem, answers: dict, folder: Path) -> dict:
-    """{param: {"texels": {group: count}, "answer" arrays with the truth put back}} for every map with a truth on
-    its own grid; groups ``confident_misses`` and ``seen``."""
+    """{param: {"key", "answer", "truth", "groups": {group: mask}}} for every map with a truth on its own grid (the
+    answer and the truth on that grid, each group a boolean mask of the texels to put at the truth): ``seen``, and
+    ``confident_misses`` where the chosen model is the map."""
     from fitting.resample import resize
     from scenes.images import read_image
 
@@ -83,11 +84,10 @@ def main(argv=None) -> int:
                              "render's expectation: a squared residual also holds the render's own variance, which "
                              "changes with the parameters; fitting.select.HeldOutJudge)")
     args = parser.parse_args(argv)
-    from fitting.select import HeldOutJudge, fitted_degrees_of_freedom
-
     from corpus import case_table
     from fitting import config_from_dict, open_fit
     from fitting.corpus import case
+    from fitting.select import HeldOutJudge, fitted_degrees_of_freedom
 
     folder = args.fits / args.case
     run = open_fit(config_from_dict(case_table(case(args.case), 120, args.steps, None)), folder)
@@ -100,6 +100,19 @@ def main(argv=None) -> int:
               "machine": f"{os.cpu_count()}-core CPU ({platform.machine()}), {mi.variant()}",
               "fit_loss": base_loss, "params": {}}
     print(f"== {args.case}: the fit's loss {base_loss:.6g} (every view, common random numbers)")
+
+    def judged(changed: dict, what: str) -> dict:
+        """The renders with ``changed`` {key: answer} against the fit's, printed as ``what`` and returned."""
+        squared = judge.residuals(dict(answers, **changed))
+        loss = judge.loss(squared, dof)
+        error = judge.standard_error(squared, base)
+        word = "worse" if loss > base_loss else "better"
+        print(f"  {what}: {abs(100 * (loss - base_loss) / base_loss):.2f} % {word} than the fit, "
+              f"{abs(loss - base_loss) / max(error, 1e-300):.1f} standard errors")
+        return {"loss": loss, "standard_error": error,
+                "against_fit_se": (loss - base_loss) / error if error > 0 else None,
+                "against_fit_percent": 100.0 * (loss - base_loss) / base_loss}
+
     found = trials(problem, answers, folder)
     for name, trial in found.items():
         entry = record["params"][name] = {}
@@ -109,30 +122,15 @@ def main(argv=None) -> int:
                 continue
             moved = trial["answer"].copy()
             moved[mask] = trial["truth"][mask]
-            squared = judge.residuals(dict(answers, **{trial["key"]: moved}))
-            loss = judge.loss(squared, dof)
-            error = judge.standard_error(squared, base)
             gap = trial["answer"][mask] - trial["truth"][mask]
-            entry[group] = {"texels": int(mask.sum()), "rms_error": float(np.sqrt(np.mean(gap ** 2))),
-                            "loss": loss, "standard_error": error,
-                            "against_fit_se": (loss - base_loss) / error if error > 0 else None,
-                            "against_fit_percent": 100.0 * (loss - base_loss) / base_loss}
-            word = "worse" if loss > base_loss else "better"
-            print(f"  {name}, {group} at the truth ({entry[group]['texels']} texels, "
-                  f"{entry[group]['rms_error']:.3f} off in RMS): {abs(entry[group]['against_fit_percent']):.2f} % "
-                  f"{word} than the fit, {abs(loss - base_loss) / max(error, 1e-300):.1f} standard errors")
+            entry[group] = {"texels": int(mask.sum()), "rms_error": float(np.sqrt(np.mean(gap ** 2)))}
+            entry[group].update(judged({trial["key"]: moved}, f"{name}, {group} at the truth ({int(mask.sum())} "
+                                                               f"texels, {entry[group]['rms_error']:.3f} off in RMS)"))
     if len(found) > 1:  # each alone against the others' fitted answers, then all of them together
         together = {trial["key"]: np.where(trial["groups"]["seen"], trial["truth"], trial["answer"])
                     for trial in found.values()}
-        squared = judge.residuals(dict(answers, **together))
-        loss = judge.loss(squared, dof)
-        error = judge.standard_error(squared, base)
-        record["every_map_at_the_truth"] = {"maps": list(found), "loss": loss, "standard_error": error,
-                                            "against_fit_se": (loss - base_loss) / error if error > 0 else None,
-                                            "against_fit_percent": 100.0 * (loss - base_loss) / base_loss}
-        word = "worse" if loss > base_loss else "better"
-        print(f"  every map at the truth together ({', '.join(found)}): {abs(100 * (loss - base_loss) / base_loss):.2f}"
-              f" % {word} than the fit, {abs(loss - base_loss) / max(error, 1e-300):.1f} standard errors")
+        record["every_map_at_the_truth"] = dict(
+            {"maps": list(found)}, **judged(together, f"every map at the truth together ({', '.join(found)})"))
     args.results.mkdir(parents=True, exist_ok=True)
     out = args.results / f"truth_loss_{args.case}{'_unbiased' if args.unbiased else ''}.json"
     out.write_text(json.dumps(record, indent=2))
