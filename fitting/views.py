@@ -474,4 +474,5 @@ def splat_counts(uv, shape) -> np.ndarray:
 
 __all__ = ["procedural_environment", "build_scene_dict", "load_scene", "place_cameras", "make_sensor",
            "render_targets", "load_targets", "read_cameras", "fov_problem", "look_at_problem", "to_world_problem",
-           "uv_observations", "pixel_texels", "texel_of", "splat_counts", "shapes_for_key", "bounding_sphere", "view_directions"]
+           "uv_observations", "pixel_texels", "texel_of", "splat_counts", "shapes_for_key", "bounding_sphere",
+           "view_directions"]
