@@ -86,7 +86,8 @@ class AnalysisStages:
     and the bar ends full."""
 
     #: Every stage, in the order an analysis runs them (the bar's total).
-    NAMES = ("release", "polish", "uncertainty", "candidates", "refit", "detail check", "flips", "region distance")
+    NAMES = ("release", "polish", "uncertainty", "candidates", "refit", "start check", "detail check", "flips",
+             "region distance")
 
     def __init__(self, show: bool):
         self.seconds = {}

@@ -35,10 +35,12 @@ and is held at its start (``NO_EVIDENCE``), unless the views prefer the fitted v
 standard errors and ``OVERRULE_MARGIN`` of the loss. So is a relief (a height, a normal map) fitted beside other
 maps of its surface (``relief_partners``): an albedo under it can absorb its shading, which no sigma of the
 analysis sees. The report gives, per parameter, the model chosen, the regions it uses, and every candidate's loss.
-Once chosen and refitted, a map answered by regions or a constant keeps in its sigma only the share of the map's
-detail around it that the views support (``fitting.detail``). Last, where a material's metallic and base colour
-are both fitted, each region's other explanation (a metal for a dielectric whose base colour absorbs the difference)
-is judged too (``fitting.flips``).
+After the refit, every parameter's choice is judged against its start once more, the others as chosen, and the
+start is kept where the views do not prefer the choice by more than ``START_SIGMAS`` standard errors (do no harm:
+``StartCheck``). Once chosen and refitted, a map answered by regions or a constant keeps in its sigma only the
+share of the map's detail around it that the views support (``fitting.detail``). Last, where a material's metallic
+and base colour are both fitted, each region's other explanation (a metal for a dielectric whose base colour absorbs
+the difference) is judged too (``fitting.flips``).
 """
 from __future__ import annotations
 
@@ -68,8 +70,17 @@ UNBIASED_SELECTION = False
 #: A parameter whose single value's sigma is at least this share of the prior's spread has no evidence in the
 #: views (they add less than half the information the range itself gives): it is held at its start.
 NO_EVIDENCE = 0.7
-#: The views overrule ``NO_EVIDENCE`` when the start's loss is above the fit's by this share and two standard errors.
+#: The views overrule ``NO_EVIDENCE`` when the start's loss is above the fit's by this share and ``START_SIGMAS``
+#: standard errors.
 OVERRULE_MARGIN = 0.05
+#: A parameter leaves its start only where the views prefer its chosen model to the start by more than this many
+#: standard errors of the difference (``START_CHECK``; the evidence a ``NO_EVIDENCE`` parameter needs, without the
+#: margin, which a relief's few per cent of the loss would fail where its standard errors are tiny).
+START_SIGMAS = 2.0
+#: Whether every parameter's final choice is judged against its start once more, after the refit, and the start
+#: kept where the views do not prefer the choice by ``START_SIGMAS`` (``StartCheck``; read at each selection, so
+#: that a reanalysis can turn it off).
+START_CHECK = True
 #: Whether a relief fitted beside other maps of its surface is judged as one without evidence (``relief_partners``;
 #: read at each selection, so that a reanalysis can turn it off).
 RELIEF_PARTNERS = True
@@ -315,7 +326,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     {key: ``fitting.release.OtherVersion``}: a map's version the release did not keep, which the views did not tell
     apart from the kept one: where the map itself is chosen, it widens its sigma as a candidate not told apart
     does (its loss and standard error are the release's). ``begin(name)``: called
-    as each part begins ("candidates", "refit", "detail check", "flips"; ``fitting.progress.AnalysisStages.begin``)."""
+    as each part begins ("candidates", "refit", "start check", "detail check", "flips";
+    ``fitting.progress.AnalysisStages.begin``)."""
     begin("candidates")
     value_sigma = value_sigma if value_sigma is not None else constant_sigma
     no_evidence, traded = {}, {}
@@ -369,7 +381,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             # standard error is tiny, and a renderer's own small bias must not count (the furnace's white
             # dielectric renders 0.6 % apart at roughness 0.5 and 0.52).
             held_loss = evidence[fp.name].get("held")
-            margin = max(2.0 * standard_errors[fp.name].get("held", 0.0), OVERRULE_MARGIN * best_loss)
+            margin = max(START_SIGMAS * standard_errors[fp.name].get("held", 0.0), OVERRULE_MARGIN * best_loss)
             if held_loss is not None and held_loss - best_loss > margin:
                 no_evidence[fp.key] = False
                 overruled.add(fp.key)
@@ -421,6 +433,21 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             if loss <= best_loss:
                 chosen, best, best_loss = trial, squared, loss
                 refitted.update(keys)
+    start_checks = {}
+    if START_CHECK:  # read here, so that a reanalysis can turn it off
+        begin("start check")
+        for fp in problem.fitted:
+            if chosen[fp.key].model == "held":
+                continue
+            held = options[fp.key][-1]
+            trial = dict(chosen, **{fp.key: held})
+            squared = judge.residuals(current(trial))
+            loss = judge.loss(squared, dof(trial))
+            error = judge.standard_error(squared, best)
+            comparisons.append(Comparison(fp.key, held, loss, chosen[fp.key], best_loss, error, held.label))
+            check = start_checks[fp.key] = StartCheck(chosen[fp.key].label, best_loss, loss, error)
+            if check.kept == "start":
+                chosen, best, best_loss = trial, squared, loss
     judged = dict(chosen)  # the picks as the comparisons hold them: the check and the flips replace them
     detail_checks = {}
     if detail_support.DETAIL_CHECK:  # read here, so that a reanalysis can turn it off
@@ -458,9 +485,14 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                              "standard errors and the margin: kept")
         elif no_evidence.get(fp.key):
             entry["note"] = "the views carry less information about it than its range does: kept at its start"
+        elif fp.key in start_checks and start_checks[fp.key].kept == "start":
+            entry["note"] = (f"the views do not prefer its chosen model ({start_checks[fp.key].choice}) to its start "
+                             f"by more than {START_SIGMAS:g} standard errors: kept at its start")
         elif fp.key in overruled:
             entry["note"] = ("its curvature says the views barely constrain it, but they prefer the fitted value "
                              "to the start by more than two standard errors: kept")
+        if fp.key in start_checks:
+            entry["start_check"] = start_checks[fp.key].as_dict()
         if fp.key in detail_checks:
             entry["detail_check"] = detail_checks[fp.key].as_dict()
         if fp.name in flipped:
@@ -474,6 +506,30 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             chosen[fp.key], report[fp.name]["unseen_from"] = filled
     sigmas = {key: c.sigma for key, c in chosen.items() if c.sigma is not None}
     return current(chosen), report, sigmas, chosen_terms
+
+
+@dataclass
+class StartCheck:
+    """A parameter's choice after the refit (``choice``, its label; ``loss``) judged against the start
+    (``start_loss``), the standard error of their difference beside them: the choice is kept only where the views
+    prefer it by more than ``START_SIGMAS`` of that error (do no harm: what the views do not decisively support
+    does not move a value off its prior). Measured on the 42 rows of the corpus's headline: every choice but two
+    beat its start by 5.6 standard errors or more; the metalness sphere's map by 2.7 (an error of 0.114 against
+    the start's 0.408), and ``fine_detail``'s 32² map of stripes finer than the pixels by 1.1, the one row that
+    ended above its start (docs/fitting.md, "The choice judged against the start")."""
+
+    choice: str
+    loss: float
+    start_loss: float
+    error: float
+
+    @property
+    def kept(self) -> str:
+        return "choice" if self.start_loss - self.loss > START_SIGMAS * self.error else "start"
+
+    def as_dict(self) -> dict:
+        return {"choice": self.choice, "loss": self.loss, "start_loss": self.start_loss,
+                "standard_error": self.error, "kept": self.kept}
 
 
 def with_ambiguity(pick: Candidate) -> dict:
@@ -575,4 +631,4 @@ def fill_unseen(fp, pick: Candidate, options: list):
 __all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
            "AT_END", "with_ambiguity", "Comparison", "release_comparison", "TOLD_APART",
            "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners", "Candidate",
-           "candidates_for", "ORDER"]
+           "candidates_for", "ORDER", "StartCheck", "START_SIGMAS", "START_CHECK"]

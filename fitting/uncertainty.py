@@ -1034,6 +1034,10 @@ def warning_for(fp, figures: dict) -> str | None:
     if traded and figures.get("model") == "held":
         return (f"{fp.name}: the {' and '.join(traded)} fitted beside it can take up any relief's shading, and the "
                 f"views do not prefer a relief decisively: kept at its start; {TELL_APART}")
+    check = figures.get("start_check") or {}
+    if check.get("kept") == "start" and figures.get("model") == "held":
+        return (f"{fp.name}: the views do not prefer its chosen model ({check['choice']}) to its start decisively: "
+                f"kept at its start; add views or a sharper environment")
     fraction = figures.get("identifiable_fraction")
     if fraction is not None and fraction < 0.5:
         causes = figures.get("unidentifiable_by") or {}

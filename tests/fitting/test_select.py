@@ -129,3 +129,42 @@ def test_a_constant_on_its_ranges_end_is_judged_by_the_renders_and_kept_exactly_
     assert end in p["evidence"] and p["evidence"][end] <= p["evidence"]["constant"], p["evidence"]
     assert result.maps["metallic"].ravel().tolist() == [1.0] and p["rmse_seen"] == 0.0
     assert p["model"] == "constant" and p["calibration"] == 1.0
+
+
+@pytest.fixture(scope="module")
+def relief_alone():
+    return _bump_plane(["height"])
+
+
+def test_a_choice_the_views_prefer_to_its_start_by_less_than_two_standard_errors_is_kept_at_the_start(
+        relief_alone, monkeypatch):
+    """A fortieth of the truth's relief: the candidates' turn prefers a map to the flat start, but by less than
+    ``START_SIGMAS`` standard errors once judged against the start after the refit; the start is kept, the report
+    and the warning say why, and its sigma covers the map it did not take. With the check off, the map."""
+    problem, truths = relief_alone
+    report, _ = _height_report(problem, truths, 0.025)
+    check = report["start_check"]
+    assert min(v for k, v in report["evidence"].items() if k != "held") < report["evidence"]["held"], \
+        "the candidates' turn chose a relief"
+    assert 0.0 < check["start_loss"] - check["loss"] <= select.START_SIGMAS * check["standard_error"], check
+    assert check["kept"] == "start" and report["model"] == "held", report
+    assert "kept at its start" in report["note"] and check["choice"] in report["note"]
+    height = problem.fitted[0]
+    assert "kept at its start" in warning_for(height, report)
+    assert check["choice"] in report["not_told_apart"], "the sigma covers the model the check set aside"
+
+    monkeypatch.setattr(select, "START_CHECK", False)
+    off, _ = _height_report(problem, truths, 0.025)
+    assert off["model"] == "map" and "start_check" not in off, off
+
+
+def test_a_choice_the_views_prefer_decisively_leaves_its_start(relief_alone, monkeypatch):
+    problem, truths = relief_alone
+    report, _ = _height_report(problem, truths, 0.1)
+    check = report["start_check"]
+    margin = (check["start_loss"] - check["loss"]) / check["standard_error"]
+    assert margin > select.START_SIGMAS and check["kept"] == "choice" and report["model"] == "map", report
+    assert "note" not in report
+    # The threshold is the rule's: asked for more standard errors than the views give, the start is kept.
+    monkeypatch.setattr(select, "START_SIGMAS", margin + 1.0)
+    assert _height_report(problem, truths, 0.1)[0]["model"] == "held"
