@@ -51,6 +51,16 @@ def override(assignment: str):
     return name.strip(), {"was": repr(old), "now": repr(value)}
 
 
+def shown(value) -> str:
+    """A figure as the printed table gives it: a number to four significant digits (a string cut to its first
+    characters had printed an error of 1.49e-08 as 1.4901), a level as its sides."""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list) and all(isinstance(side, int) for side in value):
+        return "x".join(map(str, value))
+    return str(value)
+
+
 def figures(report: dict) -> dict:
     return {name: {k: entry.get(k) for k in FIGURES} for name, entry in report["params"].items()}
 
@@ -107,7 +117,7 @@ def main(argv=None) -> int:
             print(f"  the analysis failed: {done['analysis_error']}")
         for pname, after in done["after"].items():
             before = done["before"].get(pname, {})
-            cells = "  ".join(f"{k}: {before.get(k)!s:.6} -> {after.get(k)!s:.6}" for k in FIGURES
+            cells = "  ".join(f"{k}: {shown(before.get(k))} -> {shown(after.get(k))}" for k in FIGURES
                               if k != "unidentifiable_by")
             causes = after.get("unidentifiable_by") or {}
             wide = ", ".join(f"{term} {100 * share:.0f}%" for term, share in causes.items())
