@@ -17,7 +17,9 @@ uncertainty are read, nothing is written into it. The answers are the fit's esti
 from them (each map decayed or released, as the views chose), on the map's own grid, which must be its metric
 grid (a map fitted at the metric grid's resolution, as the corpus's are); the confident misses are looked for only
 where the chosen model is the map itself (the sigma in ``uncertainty/`` is the chosen model's), and last every map
-is put at its truth together.
+is put at its truth together. ``--grids 64,128,256``: then every map at its truth drawn on each of those grids (the
+texture's box average within each of their texels), all together: where the map's grid is what keeps the truth
+from rendering as well as the fit, a finer grid of the same truth closes the gap.
 """
 from __future__ import annotations
 
@@ -79,11 +81,19 @@ def main(argv=None) -> int:
     parser.add_argument("--case", required=True, help="the corpus case's name (its folder under --fits)")
     parser.add_argument("--steps", type=int, required=True, help="the step count the fit ran with (its report's)")
     parser.add_argument("--results", type=Path, default=Path("truth_loss"))
+    parser.add_argument("--grids", default="",
+                        help="comma-separated grid sides: every map at its truth drawn on each, all together")
     parser.add_argument("--unbiased", action="store_true",
                         help="judge by the product of two independent renders' residuals (the squared error of the "
                              "render's expectation: a squared residual also holds the render's own variance, which "
                              "changes with the parameters; fitting.select.HeldOutJudge)")
     args = parser.parse_args(argv)
+    try:
+        grids = [int(side) for side in args.grids.split(",") if side.strip()]
+    except ValueError:
+        parser.error(f"--grids {args.grids}: expected comma-separated integers, e.g. 64,128,256")
+    if any(side < 2 for side in grids):
+        parser.error(f"--grids {args.grids}: every side must be at least 2")
     from corpus import case_table
     from fitting import config_from_dict, open_fit
     from fitting.corpus import case
@@ -131,6 +141,22 @@ def main(argv=None) -> int:
                     for trial in found.values()}
         record["every_map_at_the_truth"] = dict(
             {"maps": list(found)}, **judged(together, f"every map at the truth together ({', '.join(found)})"))
+    if grids and found:  # the same truths drawn finer: does the grid keep them from rendering as the fit does?
+        from fitting.resample import resize
+
+        record["truth_on_grids"] = {}
+        for side in grids:
+            drawn = {}
+            for name, trial in found.items():
+                fp = next(q for q in problem.fitted if q.name == name)
+                truth = resize(np.asarray(fp.truth, np.float64), (side, side)).reshape(side, side, -1)
+                drawn[trial["key"]] = np.clip(truth, fp.mapping.lo, fp.mapping.hi)
+            errors = problem.map_errors(dict(answers, **drawn))
+            record["truth_on_grids"][str(side)] = dict(
+                {"rmse_seen": {name: errors.get(name) for name in found}},
+                **judged(drawn, f"every map at its truth on {side}x{side} ({', '.join(found)}; "
+                                + ", ".join(f"{errors.get(name, float('nan')):.4f}" for name in found)
+                                + " off on the metric grid)"))
     args.results.mkdir(parents=True, exist_ok=True)
     out = args.results / f"truth_loss_{args.case}{'_unbiased' if args.unbiased else ''}.json"
     out.write_text(json.dumps(record, indent=2))
