@@ -299,3 +299,23 @@ def test_a_merge_refuses_cases_with_several_islands_from_two_variants(tmp_path):
     two = _run_record(tmp_path / "two.json", 120.0, {"waterbottle_sky": 1})
     with pytest.raises(runner.UsageError, match=r"the cases atlas, waterbottle_sky would change with islands"):
         runner.merge([one, two], ("islands",))
+
+
+def test_a_reanalysis_prints_its_figures_as_numbers_not_cut_strings():
+    from benchmarks.corpus_reanalyse import shown
+
+    assert shown(1.4901161193847656e-08) == "1.49e-08", "an error at the start's own value, not 1.4901"
+    assert shown(0.15084442499409192) == "0.1508" and shown([32, 32]) == "32x32"
+    assert shown(None) == "None" and shown("regions") == "regions"
+
+
+@pytest.mark.parametrize("grids, message", [("64,x", "expected comma-separated integers"),
+                                            ("1,64", "every side must be at least 2")])
+def test_the_truth_loss_grids_are_checked_before_any_fit_is_opened(tmp_path, capsys, grids, message):
+    from benchmarks import truth_loss
+
+    with pytest.raises(SystemExit):
+        truth_loss.main(["--fits", str(tmp_path), "--case", "dark", "--steps", "10", "--grids", grids,
+                         "--results", str(tmp_path / "out")])
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
