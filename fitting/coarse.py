@@ -28,6 +28,10 @@ from .islands import nearest_texel, parent_texels
 from .regions import RESOLVED_SIGMA, floored_variance, texel_evidence
 from .resample import resize
 
+#: The variance of a map's texel whose truth may hold a border the map's grid cannot place, as a share of the squared
+#: detail beyond the next coarser level (``resolution_variance``; read at each selection, so that a reanalysis can
+#: change it: 0 turns the term off).
+RESOLUTION_SHARE = 1.0 / 3.0
 #: How many of the ladder's coarser levels are offered (the nearest first): each costs the judge one render of
 #: every view, and the levels further down the ladder are what the region models already cover.
 COARSER_LEVELS = 2
@@ -94,4 +98,23 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape), terms
 
 
-__all__ = ["coarser_shapes", "coarser_map", "COARSER_LEVELS"]
+def resolution_variance(answer, coarser) -> np.ndarray:
+    """Per texel, the variance of the finest map's answer that its grid leaves: ``RESOLUTION_SHARE`` of the squared
+    detail ``d`` beyond the next coarser level (``coarser``: that level brought back to ``answer``'s grid, as
+    ``coarser_map`` gives it).
+
+    Where the truth has a border inside a texel (a label's edge, metal against paint), the texel's truth, its
+    texture's mean there, depends on where the border lies, which views that resolve the map's texels and no finer
+    cannot place: the bilinear map draws a compromise across it, the views' optimum at this grid, which the
+    curvature calls certain (the 64² metalness sphere's 16 texels of sigma at most 0.05 all lay on such borders,
+    up to 7.7 sigma off; the whole WaterBottle maps at their truth on the 32² grid render 7 % worse than the fit,
+    at 128² and 256² better: docs/fitting.md, "The map's grid in its sigma"). A step of height ``h`` between
+    neighbouring texels leaves a detail of ``h / 4`` to ``h / 2`` beyond the next coarser level (by where the step
+    falls in its coarser texel), and a border anywhere in the texel gives its mean a variance of ``h² / 12``,
+    ``d² / 3`` to ``4 d² / 3``: the term takes the lower end, since a smooth field's own curvature reads as detail
+    too and loses nothing here."""
+    detail = np.asarray(answer, np.float64) - np.asarray(coarser, np.float64)
+    return RESOLUTION_SHARE * detail ** 2
+
+
+__all__ = ["coarser_shapes", "coarser_map", "COARSER_LEVELS", "resolution_variance", "RESOLUTION_SHARE"]

@@ -49,7 +49,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import detail as detail_support
-from .coarse import coarser_map, coarser_shapes
+from . import coarse as coarse_levels
+from .coarse import coarser_map, coarser_shapes, resolution_variance
 from .flips import try_flips
 from .params import surface_of
 from .progress import no_stages
@@ -258,7 +259,6 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         ends = [] if at_end is None else [replace(fitted, answer=at_end, dof=0, detail=AT_END)]
         return [fitted] + ends + [held]
     sigma = np.asarray(sigma, np.float64)
-    fine = Candidate("map", answer, sigma, int(answer.size), resolution=tuple(answer.shape[:2]), terms=terms)
     lo, hi = fp.mapping.lo, fp.mapping.hi
     whole = None
     if whole_variance and fp.key in whole_variance:
@@ -268,6 +268,16 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         coarse, coarse_sigma, coarse_terms = coarser_map(answer, sigma, shape, lo, hi, fp.islands, whole)
         coarser.append(Candidate("map", coarse, coarse_sigma, shape[0] * shape[1] * fp.channels,
                                  f"{shape[0]}x{shape[1]}, coarser", resolution=shape, terms=coarse_terms))
+    # The map as the answer: its sigma also holds what its grid leaves where the truth may hold a border
+    # (``fitting.coarse.resolution_variance``, from the nearest coarser level); the candidates built from the map
+    # (shared, regions, a constant) weigh its texels by the views' sigma alone.
+    fine_sigma, fine_terms = sigma, terms
+    if coarser and coarse_levels.RESOLUTION_SHARE > 0:  # read here, so that a reanalysis can turn it off
+        grid = resolution_variance(answer, coarser[0].answer)
+        fine_sigma = np.sqrt(np.minimum(sigma ** 2 + grid, max((hi - lo) ** 2 / 12.0, float(np.max(sigma ** 2)))))
+        fine_terms = None if terms is None else dict(terms, resolution=grid)
+    fine = Candidate("map", answer, fine_sigma, int(answer.size), resolution=tuple(answer.shape[:2]),
+                     terms=fine_terms)
     if fp.offset_invariant:  # a constant height is the flat start itself, and regions of heights are steps
         return [fine] + coarser + [held]
     offered = partitions(problem, fp, answers) if offered is None else offered

@@ -162,7 +162,7 @@ IDENTIFIABLE_SIGMA = 0.05
 #: the iterates' average (the sigma takes the larger of the two), the spread a simpler model leaves in the map's
 #: resolved texels (regions, a coarser map, a constant), and the difference to candidates the views did not tell
 #: apart from the chosen one (``fitting.select``).
-SIGMA_TERMS = ("information", "distance", "wander", "model_spread", "ambiguity")
+SIGMA_TERMS = ("information", "distance", "wander", "model_spread", "resolution", "ambiguity")
 #: The noise is taken pixel by pixel (the sandwich variance of the least-squares answer, see
 #: ``heteroscedastic_factor``); False: one noise variance for every pixel (the Laplace approximation alone).
 HETEROSCEDASTIC = True
@@ -1015,6 +1015,8 @@ UNIDENTIFIABLE_HINTS = {
     "ambiguity": "the views do not choose between its models (report.json: not_told_apart); add views or a "
                  "sharper environment",
     "model_spread": "its texels vary more than the model the views chose can hold; add views to resolve them",
+    "resolution": "its texels hold borders finer than its grid, which these views cannot place; add views nearer "
+                  "the object (more pixels per texel)",
 }
 
 
