@@ -31,7 +31,7 @@ from .resample import resize
 #: The variance of a map's texel whose truth may hold a border the map's grid cannot place, as a share of the squared
 #: detail beyond the next coarser level (``resolution_variance``; read at each selection, so that a reanalysis can
 #: change it: 0 turns the term off).
-RESOLUTION_SHARE = 1.0 / 3.0
+RESOLUTION_SHARE = 16.0 / 27.0
 #: How many of the ladder's coarser levels are offered (the nearest first): each costs the judge one render of
 #: every view, and the levels further down the ladder are what the region models already cover.
 COARSER_LEVELS = 2
@@ -109,10 +109,10 @@ def resolution_variance(answer, coarser) -> np.ndarray:
     curvature calls certain (the 64² metalness sphere's 16 texels of sigma at most 0.05 all lay on such borders,
     up to 7.7 sigma off; the whole WaterBottle maps at their truth on the 32² grid render 7 % worse than the fit,
     at 128² and 256² better: docs/fitting.md, "The map's grid in its sigma"). A step of height ``h`` between
-    neighbouring texels leaves a detail of ``h / 4`` to ``h / 2`` beyond the next coarser level (by where the step
-    falls in its coarser texel), and a border anywhere in the texel gives its mean a variance of ``h² / 12``,
-    ``d² / 3`` to ``4 d² / 3``: the term takes the lower end, since a smooth field's own curvature reads as detail
-    too and loses nothing here."""
+    neighbouring texels leaves a detail of ``h / 4`` (the step on a coarser texel's edge) to ``3 h / 8`` (through
+    its middle) beyond the next coarser level, the mean of its texels drawn back bilinearly; a border anywhere in
+    the texel gives the texel's mean a variance of ``h² / 12``, so ``16 d² / 27`` to ``4 d² / 3``: the term takes
+    the lower end (a smooth field's own curvature reads as detail too, where nothing is lost)."""
     detail = np.asarray(answer, np.float64) - np.asarray(coarser, np.float64)
     return RESOLUTION_SHARE * detail ** 2
 
