@@ -1,8 +1,12 @@
 """Coarser maps (fitting/coarse.py): the ladder's coarser levels offered, a smooth map kept and confident, detail the
-coarse level cannot draw in its sigma, unseen texels from their resolved neighbours, no mixing across UV islands."""
+coarse level cannot draw in its sigma, unseen texels from their resolved neighbours, no mixing across UV islands; the
+finest map's own grid in its sigma where a border may lie inside a texel (``resolution_variance``)."""
 import numpy as np
 
-from fitting.coarse import COARSER_LEVELS, coarser_map, coarser_shapes
+import pytest
+
+from fitting import coarse, select
+from fitting.coarse import COARSER_LEVELS, coarser_map, coarser_shapes, resolution_variance
 from fitting.islands import IslandAtlas
 
 FINE = 32
@@ -75,3 +79,49 @@ def test_a_map_fitted_finer_than_the_views_support_comes_out_at_a_coarser_level(
     finest = [h["map_error"]["roughness"] for h in result.report["history"] if "map_error" in h][-1]
     assert entry["model"] == "map" and entry["map_level"][0] < 32, entry["evidence"]
     assert entry["rmse_seen"] < finest - 0.005, (entry["rmse_seen"], finest)
+
+
+def _step(column: int, low=0.2, high=0.8):
+    answer = np.full((16, 16, 1), low)
+    answer[:, column:] = high
+    return answer
+
+
+@pytest.mark.parametrize("column, share", [(8, 0.25), (9, 0.375)])
+def test_a_step_leaves_a_quarter_to_three_eighths_of_its_height_as_detail_beyond_the_coarser_level(column, share):
+    """On a coarser texel's edge (column 8 of 16 at 8²) the detail beside the step is h/4; through its middle,
+    3h/8: the resolution term, 16/27 of its square, is then exactly a border's h²/12 at the middle and below it
+    on the edge; flat texels away from the step get nothing."""
+    answer, h = _step(column), 0.6
+    reconstruction, _, _ = coarser_map(answer, np.full(answer.shape, 0.01), (8, 8), 0.0, 1.0)
+    detail = np.abs(answer - reconstruction)[4, :, 0]  # a row away from the top and bottom edges
+    assert detail.max() == pytest.approx(share * h, abs=2e-3), detail
+    variance = resolution_variance(answer, reconstruction)
+    assert np.sqrt(variance.max()) <= h / np.sqrt(12.0) + 1e-3
+    if column == 9:
+        assert np.sqrt(variance.max()) == pytest.approx(h / np.sqrt(12.0), abs=2e-3)
+    assert np.all(variance[:, :column - 2] < 1e-6) and np.all(variance[:, column + 2:] < 1e-6)
+
+
+def test_the_finest_map_candidate_carries_its_grid_in_its_sigma_and_the_simpler_ones_do_not(monkeypatch):
+    """The map candidate of ``select.candidates_for``: its variance is the views' plus the resolution term, named in
+    its terms; the coarser and region candidates are built from the views' sigma alone; with the share at 0, the
+    map's sigma is the views'."""
+    from fit_fixtures import make_config, sphere_scene, stripes
+    from fitting.problem import Problem
+
+    problem = Problem.build(make_config(sphere_scene(stripes(16)), ["roughness"], res=16, views=2, spp=2,
+                                        start_resolution=8, max_resolution=16))
+    fp = problem.fitted[0]
+    answer = stripes(16)[..., None].astype(np.float64)
+    sigma = np.full(answer.shape, 0.01)
+    terms = {"information": sigma ** 2}
+    options = select.candidates_for(problem, fp, answer, sigma, {fp.key: answer}, None, terms=terms)
+    fine, nearest = options[0], next(c for c in options if c.detail.endswith("coarser"))
+    expected = resolution_variance(answer, nearest.answer)
+    assert expected.max() == pytest.approx(16 / 27 * (0.35 / 4) ** 2, rel=0.02), "the stripes' edge: a border"
+    assert np.allclose(fine.sigma ** 2, sigma ** 2 + expected) and np.allclose(fine.terms["resolution"], expected)
+    assert all("resolution" not in (c.terms or {}) for c in options[1:])
+    monkeypatch.setattr(coarse, "RESOLUTION_SHARE", 0.0)
+    plain = select.candidates_for(problem, fp, answer, sigma, {fp.key: answer}, None, terms=terms)[0]
+    assert np.array_equal(plain.sigma, sigma) and "resolution" not in plain.terms

@@ -8,6 +8,7 @@ import materials  # noqa: F401
 
 from fit_fixtures import make_config, sphere_scene, stripes
 from fitting import config_from_dict, fit
+from fitting.uncertainty import SIGMA_TERMS
 from scenes.images import bitmap_texture, read_image
 
 
@@ -73,8 +74,8 @@ def test_a_parameter_the_lighting_cannot_reveal_is_held_at_its_start_with_a_larg
 def test_a_detailed_maps_sigma_is_calibrated_on_its_seen_texels():
     """Synthetic truth known: most seen texels lie within two sigma of it (the report's calibration).
 
-    Measured here: 0.81 (the aim is 0.9; the misses are texels on the stripes' edge, where a 16² bilinear map
-    cannot follow the truth's step and the diagonal curvature does not see the neighbours' trade-off)."""
+    Measured here: 0.93 (0.81 when first written, the misses on the stripes' edge, where a 16² bilinear map cannot
+    follow the truth's step; the analysis has gained terms since)."""
     result = fit(make_config(sphere_scene(stripes()), ["roughness"], res=32, views=6, iterations=150, spp=4,
                              start_resolution=8, max_resolution=16))
     p = result.report["params"]["roughness"]
@@ -82,7 +83,7 @@ def test_a_detailed_maps_sigma_is_calibrated_on_its_seen_texels():
     assert p["calibration"] >= 0.75, p
     assert 0 < p["identifiable_fraction"] <= 1 and p["rmse_identifiable"] <= p["rmse_seen"] + 1e-9
     # Every seen texel that is not identifiable is put down to one term of its variance.
-    assert set(p["unidentifiable_by"]) <= {"information", "distance", "wander", "model_spread", "ambiguity"}, p
+    assert set(p["unidentifiable_by"]) <= set(SIGMA_TERMS), p
     assert sum(p["unidentifiable_by"].values()) == pytest.approx(1.0 - p["identifiable_fraction"])
     # The pixels that see the map are noisier than the mean pixel of the views (measured: 2.5 times, weighted by
     # how much of the map each sees): the sigma takes their noise, not the mean's.
