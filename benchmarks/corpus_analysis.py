@@ -16,6 +16,9 @@ the metric grid, as the report measures them (``fitting.metrics.error_by_group``
   ``gutter`` (seen texels whose centre lies in a gutter: the views' bilinear footprint reaches them);
 - beside a fitted metallic with a truth: ``metallic_right`` / ``metallic_wrong``, where that map is within 0.25
   of its truth or not (the flips' second basin);
+- ``truth_border`` / ``truth_flat``: texels whose truth, at the texture's own resolution, spans more than
+  ``BORDER_SPAN`` of the range within the texel or not (a border the metric grid's texel holds), and
+  ``identifiable_border``: those of the first the sigma calls identifiable (the map's grid claimed certain);
 - ``fine_detail`` also scores the answer against the truth's mean (what the views can see), ``uniform_sky`` how
   far the answer moved from the start.
 
@@ -54,7 +57,10 @@ COLOUR_CLUSTERS = 16
 #: The order groups are printed in.
 ORDER = ("seen", "resolved", "seen_unresolved", "identifiable", "unidentifiable", "hits_low", "hits_mid",
          "hits_high", "colour_edge", "colour_interior", "metal", "dielectric", "between", "island_edge",
-         "island_interior", "gutter", "metallic_right", "metallic_wrong")
+         "island_interior", "gutter", "metallic_right", "metallic_wrong", "truth_border", "truth_flat",
+         "identifiable_border")
+#: A texel whose truth at the texture's resolution spans more than this share of the range holds a border.
+BORDER_SPAN = 0.1
 #: A texel's fitted metallic counts as *wrong* (the other basin: a metal for a dielectric) this far from its truth.
 METALLIC_WRONG = 0.25
 
@@ -67,6 +73,26 @@ def near_island_edge(islands: np.ndarray) -> np.ndarray:
     for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
         edge |= padded[1 + dy:1 + dy + islands.shape[0], 1 + dx:1 + dx + islands.shape[1]] != centre
     return edge & (islands >= 0)
+
+
+def truth_span(fp) -> np.ndarray:
+    """(h, w) on the metric grid: how far the truth's texels of the texture's own resolution within each metric
+    texel lie apart (largest channel's max - min)."""
+    from fitting.islands import parent_texels
+
+    truth = np.asarray(fp.truth, np.float64)
+    truth = truth.reshape(*truth.shape[:2], -1)
+    grid = tuple(fp.metric_shape)
+    parent = parent_texels(truth.shape[:2], grid)
+    n = grid[0] * grid[1]
+    span = np.zeros(n)
+    for c in range(truth.shape[-1]):
+        values = truth[..., c].ravel()
+        high, low = np.full(n, -np.inf), np.full(n, np.inf)
+        np.maximum.at(high, parent, values)
+        np.minimum.at(low, parent, values)
+        span = np.maximum(span, np.where(np.isfinite(high - low), high - low, 0.0))
+    return span.reshape(grid)
 
 
 def problem_of(name: str, folder: Path):
@@ -110,6 +136,9 @@ def texel_groups(name: str, case: dict, problem, fp, sigma: np.ndarray) -> dict:
             shares = shares_of(partition.labels, partition.count, fp.metric_shape).max(axis=1)
             inside = shares.reshape(fp.metric_shape) >= 0.999
             out.update(colour_edge=~inside, colour_interior=inside)
+    if fp.truth is not None and np.ndim(fp.truth) >= 2:
+        border = truth_span(fp) > BORDER_SPAN * (fp.mapping.hi - fp.mapping.lo)
+        out.update(truth_border=border, truth_flat=~border, identifiable_border=border & identifiable)
     if fp.name in ("metallic", "metalness"):
         truth = fp.truth_metric.max(axis=-1)
         out.update(metal=truth >= 0.99, dielectric=truth <= 0.01, between=(truth > 0.01) & (truth < 0.99))
