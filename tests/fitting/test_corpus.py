@@ -319,3 +319,16 @@ def test_the_truth_loss_grids_are_checked_before_any_fit_is_opened(tmp_path, cap
                          "--results", str(tmp_path / "out")])
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_texel_whose_truth_holds_a_border_is_told_from_a_flat_one():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from benchmarks.corpus_analysis import truth_span
+
+    truth = np.full((8, 8, 1), 0.2)
+    truth[:, 3:] = 0.9  # a border inside the first column of 2 x 2 metric texels (texture columns 0-3)
+    span = truth_span(SimpleNamespace(truth=truth, metric_shape=(2, 2)))
+    assert span.shape == (2, 2) and np.allclose(span[:, 0], 0.7) and np.allclose(span[:, 1], 0.0)
