@@ -238,8 +238,19 @@ def table_rows(records: dict) -> list[tuple]:
                          _fmt(p["identifiable_fraction"], percent=True), _wide_by(p),
                          _fmt(p["calibration"], percent=True),
                          _model_text(p), f"{rec['pbrfit']['seconds']:.0f}", _fmt(p["baseline_rmse"]),
-                         _fmt(p["ratio"], 1) + ("x" if p["ratio"] is not None else ""), ", ".join(flags)))
+                         ratio_text(p["ratio"]), ", ".join(flags)))
     return rows
+
+
+#: Above this, a ratio is printed as a bound: it says pbrfit's error is nought (a value held exactly at a truth that
+#: is its start), and its digits would only be the float's rounding (the record keeps the number).
+RATIO_SHOWN = 1000.0
+
+
+def ratio_text(ratio) -> str:
+    if ratio is None:
+        return _fmt(None)
+    return f">{RATIO_SHOWN:.0f}x" if ratio > RATIO_SHOWN else f"{_fmt(ratio, 1)}x"
 
 
 def _model_text(p: dict) -> str:

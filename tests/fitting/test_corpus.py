@@ -332,3 +332,10 @@ def test_a_texel_whose_truth_holds_a_border_is_told_from_a_flat_one():
     truth[:, 3:] = 0.9  # a border inside the first column of 2 x 2 metric texels (texture columns 0-3)
     span = truth_span(SimpleNamespace(truth=truth, metric_shape=(2, 2)))
     assert span.shape == (2, 2) and np.allclose(span[:, 0], 0.7) and np.allclose(span[:, 1], 0.0)
+
+
+def test_a_ratio_over_an_error_of_nought_is_printed_as_a_bound():
+    from benchmarks import corpus as runner
+
+    assert runner.ratio_text(0.101 / 1.49e-08) == ">1000x" and runner.ratio_text(2.94) == "2.9x"
+    assert runner.ratio_text(None) == runner._fmt(None)
