@@ -523,10 +523,11 @@ class StartCheck:
     """A parameter's choice after the refit (``choice``, its label; ``loss``) judged against the start
     (``start_loss``), the standard error of their difference beside them: the choice is kept only where the views
     prefer it by more than ``START_SIGMAS`` of that error (do no harm: what the views do not decisively support
-    does not move a value off its prior). Measured on the 42 rows of the corpus's headline: every choice but two
-    beat its start by 5.6 standard errors or more; the metalness sphere's map by 2.7 (an error of 0.114 against
-    the start's 0.408), and ``fine_detail``'s 32² map of stripes finer than the pixels by 1.1, the one row that
-    ended above its start (docs/fitting.md, "The choice judged against the start")."""
+    does not move a value off its prior). Measured on the corpus's headline fits, analysed again: of the 41 choices
+    that were not the start, all but three beat it by 5.6 standard errors or more; the metalness sphere's maps by
+    2.7 (an error of 0.114 against the start's 0.408: kept), and ``fine_detail``'s 32² map of stripes finer than
+    the pixels by 1.1, the one row that had ended above its start (docs/fitting.md, "The choice judged against the
+    start")."""
 
     choice: str
     loss: float
