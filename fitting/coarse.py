@@ -106,9 +106,9 @@ def resolution_variance(answer, coarser) -> np.ndarray:
     Where the truth has a border inside a texel (a label's edge, metal against paint), the texel's truth, its
     texture's mean there, depends on where the border lies, which views that resolve the map's texels and no finer
     cannot place: the bilinear map draws a compromise across it, the views' optimum at this grid, which the
-    curvature calls certain (14 of the 64² metalness sphere's 16 texels of sigma at most 0.05 lay on such
-    borders and held all their misses, 4.3 sigma off in RMS; the whole WaterBottle maps at their truth on the 32² grid render 7 % worse than the fit,
-    at 128² and 256² better: docs/fitting.md, "The map's grid in its sigma"). A step of height ``h`` between
+    curvature calls certain (14 of the 64² metalness sphere's 16 texels of sigma at most 0.05 lay on such borders
+    and held all their misses, 4.3 sigma off in RMS; WaterBottle's maps at their truth on its 32² grid render 4 to 9 %
+    worse than the fit, on 256² better: docs/fitting.md, "The map's grid in its sigma"). A step of height ``h`` between
     neighbouring texels leaves a detail of ``h / 4`` (the step on a coarser texel's edge) to ``3 h / 8`` (through
     its middle) beyond the next coarser level, the mean of its texels drawn back bilinearly; a border anywhere in
     the texel gives the texel's mean a variance of ``h² / 12``, so ``16 d² / 27`` to ``4 d² / 3``: the term takes
