@@ -363,6 +363,11 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     def dof(choice):
         return sum(c.dof for c in choice.values())
 
+    def judge_trial(trial):
+        """(squared residuals, loss, standard error of its difference from the choice as it stands) of ``trial``."""
+        squared = judge.residuals(current(trial))
+        return squared, judge.loss(squared, dof(trial)), judge.standard_error(squared, best)
+
     best = judge.residuals(current(chosen))
     best_loss = judge.loss(best, dof(chosen))
     comparisons = []  # every judged difference, for ``widen_for_ambiguity``
@@ -375,10 +380,9 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         evidence[fp.name][chosen[fp.key].label] = best_loss
         for candidate in options[fp.key][1:]:
             trial = dict(chosen, **{fp.key: candidate})
-            squared = judge.residuals(current(trial))
-            loss = judge.loss(squared, dof(trial))
+            squared, loss, error = judge_trial(trial)
             evidence[fp.name][candidate.label] = loss
-            error = standard_errors[fp.name][candidate.label] = judge.standard_error(squared, best)
+            standard_errors[fp.name][candidate.label] = error
             comparisons.append(Comparison(fp.key, candidate, loss, chosen[fp.key], best_loss, error, candidate.label))
             # Later candidates are simpler: an equal loss goes to them.
             if loss <= best_loss:
@@ -431,10 +435,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
             keys = [k for k in refits if trial[k] is refits[k] and chosen[k] is not refits[k]]
             if not keys:
                 continue
-            squared = judge.residuals(current(trial))
-            loss = judge.loss(squared, dof(trial))
+            squared, loss, error = judge_trial(trial)
             suffix = "" if len(keys) == 1 else " (with " + ", ".join(names[k] for k in keys) + ")"
-            error = judge.standard_error(squared, best)
             for key in keys:
                 evidence[names[key]][refits[key].label + suffix] = loss
                 standard_errors[names[key]][refits[key].label + suffix] = error
@@ -451,9 +453,7 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
                 continue
             held = options[fp.key][-1]
             trial = dict(chosen, **{fp.key: held})
-            squared = judge.residuals(current(trial))
-            loss = judge.loss(squared, dof(trial))
-            error = judge.standard_error(squared, best)
+            squared, loss, error = judge_trial(trial)
             comparisons.append(Comparison(fp.key, held, loss, chosen[fp.key], best_loss, error, held.label))
             check = start_checks[fp.key] = StartCheck(chosen[fp.key].label, best_loss, loss, error)
             if check.kept == "start":
