@@ -1,5 +1,8 @@
 """pbrfit's fitting method against the hand-written tutorial loop (issue 5), in one run.
 
+Its cases set the method's options per case (the metalness sphere's and the height's ladders, the height's lighting):
+they are extra rows, not the headline, which runs every case at the defaults (``benchmarks/corpus.py``).
+
 Cases (the course's and Khronos' real assets; skipped with a note where absent):
 
 (a) ``waterbottle``: WaterBottle's own roughness and metallic maps as truth, 8 views at 128², 120 s.
