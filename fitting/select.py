@@ -274,7 +274,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
     fine_sigma, fine_terms = sigma, terms
     if coarser and coarse_levels.RESOLUTION_SHARE > 0:  # read here, so that a reanalysis can turn it off
         grid = resolution_variance(answer, coarser[0].answer)
-        fine_sigma = np.sqrt(np.minimum(sigma ** 2 + grid, max((hi - lo) ** 2 / 12.0, float(np.max(sigma ** 2)))))
+        fine_sigma = widened_sigma(sigma ** 2 + grid, sigma ** 2, (hi - lo) ** 2 / 12.0)
         fine_terms = None if terms is None else dict(terms, resolution=grid)
     fine = Candidate("map", answer, fine_sigma, int(answer.size), resolution=tuple(answer.shape[:2]),
                      terms=fine_terms)
@@ -621,7 +621,13 @@ def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: floa
         labels.append(label)
     if not labels:
         return None
-    return replace(pick, sigma=np.sqrt(np.minimum(widened, max(prior_variance, variance.max())))), labels
+    return replace(pick, sigma=widened_sigma(widened, variance, prior_variance)), labels
+
+
+def widened_sigma(widened, own_variance, prior_variance: float) -> np.ndarray:
+    """The sigma of a variance ``widened`` beyond a candidate's ``own_variance``: capped at the prior's variance, as
+    every sigma is, or at the own largest where that is wider already (a widening never narrows)."""
+    return np.sqrt(np.minimum(widened, max(prior_variance, float(np.max(own_variance)))))
 
 
 def fill_unseen(fp, pick: Candidate, options: list):
