@@ -44,9 +44,9 @@ IDENTIFIABLE = 0.05
 
 
 def trials(problem, answers: dict, folder: Path) -> dict:
-    """{param: {"key", "answer", "truth", "groups": {group: mask}}} for every map with a truth on its own grid (the
-    answer and the truth on that grid, each group a boolean mask of the texels to put at the truth): ``seen``, and
-    ``confident_misses`` where the chosen model is the map."""
+    """{param: {"param" (its FittedParam), "key", "answer", "truth", "groups": {group: mask}}} for every map with a
+    truth on its own grid (the answer and the truth on that grid, each group a boolean mask of the texels to put at
+    the truth): ``seen``, and ``confident_misses`` where the chosen model is the map."""
     from fitting.resample import resize
     from scenes.images import read_image
 
@@ -71,7 +71,7 @@ def trials(problem, answers: dict, folder: Path) -> dict:
         chosen = resize(chosen[..., : answer.shape[-1]], answer.shape[:2]).reshape(answer.shape)
         if np.max(np.abs(chosen - answer)[seen], initial=0.0) < 1e-3:
             groups["confident_misses"] = seen & (sigma <= IDENTIFIABLE * span) & (np.abs(answer - truth) > 2 * sigma)
-        found[fp.name] = {"key": fp.key, "answer": answer, "truth": truth, "groups": groups}
+        found[fp.name] = {"param": fp, "key": fp.key, "answer": answer, "truth": truth, "groups": groups}
     return found
 
 
@@ -147,8 +147,8 @@ def main(argv=None) -> int:
         record["truth_on_grids"] = {}
         for side in grids:
             drawn = {}
-            for name, trial in found.items():
-                fp = next(q for q in problem.fitted if q.name == name)
+            for trial in found.values():
+                fp = trial["param"]
                 truth = resize(np.asarray(fp.truth, np.float64), (side, side)).reshape(side, side, -1)
                 drawn[trial["key"]] = np.clip(truth, fp.mapping.lo, fp.mapping.hi)
             errors = problem.map_errors(dict(answers, **drawn))
