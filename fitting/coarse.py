@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .islands import nearest_texel, parent_texels
+from .islands import IslandAtlas, nearest_texel, parent_texels
 from .regions import RESOLVED_SIGMA, floored_variance, texel_evidence
 from .resample import resize
 
@@ -98,10 +98,31 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape), terms
 
 
-def resolution_variance(answer, coarser) -> np.ndarray:
+def plain_coarser(answer, shape, lo: float, hi: float, atlas=None, seen=None) -> np.ndarray:
+    """``answer`` (h, w, C) brought down to ``shape`` and back up as ``coarser_map`` does, each coarse texel the plain
+    mean of its fine texels (within islands) instead of their information-weighted one: the next coarser level that
+    ``resolution_variance``'s derivation takes. ``seen`` (h, w) bool or None: the texels some view sees, taken as
+    islands of their own (a texel no view sees shows its start, no border of the truth's: neither a coarse texel's
+    mean nor the bilinear reconstruction of a seen texel reads it).
+
+    Weighted by the views' information, a coarse texel follows its one confident fine texel, whose detail then
+    vanishes however far its neighbours lie: the metalness sphere's two confident misses were each such a texel, at
+    0.73 and 0.59 between neighbours at 0 and 1 whose sigma was the prior's (docs/fitting.md, "The grid's term
+    against the plain mean")."""
+    answer = np.asarray(answer, np.float64)
+    fine_shape = answer.shape[:2]
+    if seen is not None and np.shape(seen) == fine_shape and not np.all(seen):
+        labels = 0 if atlas is None else np.asarray(atlas.labels(fine_shape))
+        atlas = IslandAtlas(np.where(np.asarray(seen, bool), labels, -1))
+    # A sigma of nought (floored to 1e-6 by ``texel_evidence``): equal weights, and the prior's none.
+    return coarser_map(answer, np.zeros_like(answer), shape, lo, hi, atlas)[0]
+
+
+def resolution_variance(answer, shape, lo: float, hi: float, atlas=None, seen=None) -> np.ndarray:
     """Per texel, the variance of the finest map's answer that its grid leaves: ``RESOLUTION_SHARE`` of the squared
-    detail ``d`` beyond the next coarser level (``coarser``: that level brought back to ``answer``'s grid, as
-    ``coarser_map`` gives it).
+    detail ``d`` beyond the next coarser level (``shape``), the plain mean of its texels within islands
+    (``plain_coarser``; ``atlas``, ``seen`` as there; nought where no view sees the texel, which draws no
+    compromise across a border).
 
     Where the truth has a border inside a texel (a label's edge, metal against paint), the texel's truth, its
     texture's mean there, depends on where the border lies, which views that resolve the map's texels and no finer
@@ -112,9 +133,17 @@ def resolution_variance(answer, coarser) -> np.ndarray:
     neighbouring texels leaves a detail of ``h / 4`` (the step on a coarser texel's edge) to ``3 h / 8`` (through
     its middle) beyond the next coarser level, the mean of its texels drawn back bilinearly; a border anywhere in
     the texel gives the texel's mean a variance of ``h² / 12``, so ``16 d² / 27`` to ``4 d² / 3``: the term takes
-    the lower end (a smooth field's own curvature reads as detail too, where nothing is lost)."""
-    detail = np.asarray(answer, np.float64) - np.asarray(coarser, np.float64)
-    return RESOLUTION_SHARE * detail ** 2
+    the lower end (a smooth field's own curvature reads as detail too, where nothing is lost; the coarser grid moved
+    by half a coarse texel would put every step through a middle, and give the flat texels beside it a term of ``h /
+    8``'s: not taken)."""
+    answer = np.asarray(answer, np.float64)
+    if seen is not None and np.shape(seen) == answer.shape[:2] and not np.any(seen):
+        return np.zeros_like(answer)
+    variance = RESOLUTION_SHARE * (answer - plain_coarser(answer, shape, lo, hi, atlas, seen)) ** 2
+    if seen is not None and np.shape(seen) == answer.shape[:2]:
+        variance[~np.asarray(seen, bool)] = 0.0
+    return variance
 
 
-__all__ = ["coarser_shapes", "coarser_map", "COARSER_LEVELS", "resolution_variance", "RESOLUTION_SHARE"]
+__all__ = ["coarser_shapes", "coarser_map", "plain_coarser", "COARSER_LEVELS", "resolution_variance",
+           "RESOLUTION_SHARE"]

@@ -269,11 +269,12 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
         coarser.append(Candidate("map", coarse, coarse_sigma, shape[0] * shape[1] * fp.channels,
                                  f"{shape[0]}x{shape[1]}, coarser", resolution=shape, terms=coarse_terms))
     # The map as the answer: its sigma also holds what its grid leaves where the truth may hold a border
-    # (``fitting.coarse.resolution_variance``, from the nearest coarser level); the candidates built from the map
-    # (shared, regions, a constant) weigh its texels by the views' sigma alone.
+    # (``fitting.coarse.resolution_variance``, from the nearest coarser level's plain mean); the candidates built
+    # from the map (shared, regions, a constant) weigh its texels by the views' sigma alone.
     fine_sigma, fine_terms = sigma, terms
     if coarser and coarse_levels.RESOLUTION_SHARE > 0:  # read here, so that a reanalysis can turn it off
-        grid = resolution_variance(answer, coarser[0].answer)
+        seen = None if fp.coverage is None else np.asarray(fp.coverage) > 0
+        grid = resolution_variance(answer, coarser[0].resolution, lo, hi, fp.islands, seen)
         fine_sigma = widened_sigma(sigma ** 2 + grid, sigma ** 2, (hi - lo) ** 2 / 12.0)
         fine_terms = None if terms is None else dict(terms, resolution=grid)
     fine = Candidate("map", answer, fine_sigma, int(answer.size), resolution=tuple(answer.shape[:2]),

@@ -1,6 +1,7 @@
 """Coarser maps (fitting/coarse.py): the ladder's coarser levels offered, a smooth map kept and confident, detail the
 coarse level cannot draw in its sigma, unseen texels from their resolved neighbours, no mixing across UV islands; the
-finest map's own grid in its sigma where a border may lie inside a texel (``resolution_variance``)."""
+finest map's own grid in its sigma where a border may lie inside a texel (``resolution_variance``), against the plain
+mean of the seen texels within islands."""
 import numpy as np
 
 import pytest
@@ -96,11 +97,55 @@ def test_a_step_leaves_a_quarter_to_three_eighths_of_its_height_as_detail_beyond
     reconstruction, _, _ = coarser_map(answer, np.full(answer.shape, 0.01), (8, 8), 0.0, 1.0)
     detail = np.abs(answer - reconstruction)[4, :, 0]  # a row away from the top and bottom edges
     assert detail.max() == pytest.approx(share * h, abs=2e-3), detail
-    variance = resolution_variance(answer, reconstruction)
+    variance = resolution_variance(answer, (8, 8), 0.0, 1.0)
     assert np.sqrt(variance.max()) <= h / np.sqrt(12.0) + 1e-3
     if column == 9:
         assert np.sqrt(variance.max()) == pytest.approx(h / np.sqrt(12.0), abs=2e-3)
     assert np.all(variance[:, :column - 2] < 1e-6) and np.all(variance[:, column + 2:] < 1e-6)
+
+
+def test_a_confident_texel_between_two_sides_keeps_its_border_s_term_beside_unconfident_neighbours():
+    """A maze's corner as the metalness sphere's fit drew it: one texel at 0.73 between a metal's 1 and a dielectric's
+    0, the only confident texel of its coarser block, its neighbours at the range's ends with the prior's sigma.
+    The coarser level weighted by the views' information follows that texel and leaves it little detail; the plain
+    mean, which the term's derivation takes, leaves it two and a half times the term's sigma (0.146 against
+    0.058 here)."""
+    answer = np.ones((16, 16, 1))
+    answer[8:, 8:] = 0.0  # the dielectric's corner
+    answer[8, 8] = 0.73
+    sigma = np.full(answer.shape, PRIOR)
+    sigma[8, 8] = 0.039
+    weighted, _, _ = coarser_map(answer, sigma, (8, 8), 0.0, 1.0)
+    from_weighted = np.sqrt(coarse.RESOLUTION_SHARE) * abs(answer[8, 8, 0] - weighted[8, 8, 0])
+    from_plain = np.sqrt(resolution_variance(answer, (8, 8), 0.0, 1.0))
+    assert from_plain[8, 8, 0] > 2.0 * from_weighted and from_plain[8, 8, 0] > 0.12, (from_plain[8, 8], from_weighted)
+    assert np.all(from_plain[:, :6] < 1e-6) and np.all(from_plain[:6] < 1e-6), "the flat metal away from it"
+
+
+def test_texels_no_view_sees_give_no_border_to_their_seen_neighbours():
+    """The unseen half of a map kept its start (0.5) beside a seen half fitted flat at 0.2: with ``seen`` the coarser
+    level is the seen texels' own mean and the seen texels get no term; counted, they would read as a border."""
+    answer = np.full((16, 16, 1), 0.2)
+    answer[:, 7:] = 0.5
+    seen = np.zeros((16, 16), bool)
+    seen[:, :7] = True
+    with_seen = resolution_variance(answer, (8, 8), 0.0, 1.0, seen=seen)
+    assert np.max(with_seen) < 1e-12, "and the unseen texels, which draw no compromise, none either"
+    assert np.max(resolution_variance(answer, (8, 8), 0.0, 1.0, seen=np.zeros_like(seen))) == 0.0, "a map unseen"
+    assert np.max(resolution_variance(answer, (8, 8), 0.0, 1.0)[seen]) > 0.005
+
+
+def test_the_grid_s_term_sees_no_border_between_two_islands():
+    """Two islands of different constants meeting inside a coarse texel's span (and a gutter): the coarser level is
+    taken within islands, so no texel holds a border's term; without the atlas the seam does."""
+    labels = np.zeros((FINE, FINE), int)
+    labels[:, 13:] = 1
+    labels[:, 20:22] = -1
+    answer = np.where(labels[..., None] == 1, 0.8, 0.2)
+    atlas = IslandAtlas(labels)
+    on_islands = resolution_variance(answer, (16, 16), 0.0, 1.0, atlas=atlas)
+    assert np.max(on_islands[labels >= 0]) < 1e-12, np.max(on_islands[labels >= 0])
+    assert np.max(resolution_variance(answer, (16, 16), 0.0, 1.0)[labels >= 0]) > 0.01
 
 
 def test_the_finest_map_candidate_carries_its_grid_in_its_sigma_and_the_simpler_ones_do_not(monkeypatch):
@@ -118,8 +163,10 @@ def test_the_finest_map_candidate_carries_its_grid_in_its_sigma_and_the_simpler_
     terms = {"information": sigma ** 2}
     options = select.candidates_for(problem, fp, answer, sigma, {fp.key: answer}, None, terms=terms)
     fine, nearest = options[0], next(c for c in options if c.detail.endswith("coarser"))
-    expected = resolution_variance(answer, nearest.answer)
-    assert expected.max() == pytest.approx(16 / 27 * (0.35 / 4) ** 2, rel=0.02), "the stripes' edge: a border"
+    expected = resolution_variance(answer, nearest.resolution, 0.0, 1.0, fp.islands, np.asarray(fp.coverage) > 0)
+    # The seen band's interior, beside the step on a coarser texel's edge: h/4 of detail; nothing away from it.
+    assert np.allclose(expected[5:15, 7:9], 16 / 27 * (0.35 / 4) ** 2, rtol=0.02), "the stripes' edge: a border"
+    assert expected[:, :6].max() < 1e-9 and expected[:, 10:].max() < 1e-9
     assert np.allclose(fine.sigma ** 2, sigma ** 2 + expected) and np.allclose(fine.terms["resolution"], expected)
     assert all("resolution" not in (c.terms or {}) for c in options[1:])
     monkeypatch.setattr(coarse, "RESOLUTION_SHARE", 0.0)
