@@ -339,3 +339,35 @@ def test_a_ratio_over_an_error_of_nought_is_printed_as_a_bound():
 
     assert runner.ratio_text(0.101 / 1.49e-08) == ">1000x" and runner.ratio_text(2.94) == "2.9x"
     assert runner.ratio_text(None) == runner._fmt(None)
+
+
+def test_the_loop_at_the_whole_time_reads_its_error_at_the_budget_from_the_same_run():
+    from benchmarks import tutorial_total_time as total
+
+    history = [{"step": 0, "t": 0.0, "map_error": {"r": 0.5}}, {"step": 1, "t": 60.0, "map_error": {"r": 0.3}},
+               {"step": 2, "t": 120.5, "map_error": {"r": 0.2}}, {"step": 3, "t": 150.0, "map_error": {"r": 0.1}}]
+    assert total.error_at(history, 120.0) == {"r": 0.3}, "the last step inside the budget, not the one past it"
+    assert total.error_at(history, 0.0) == {"r": 0.5} and total.error_at(history, 1e9) == {"r": 0.1}
+    records = {"a": {"params": {"r": {"pbrfit_rmse_seen": 0.01, "tutorial_at_budget": 0.05, "tutorial_at_total": 0.02,
+                                      "ratio_at_budget": 5.0, "ratio_at_total": 2.0},
+                                "m": {"pbrfit_rmse_seen": 0.0, "tutorial_at_budget": 0.0, "tutorial_at_total": 0.0,
+                                      "ratio_at_budget": None, "ratio_at_total": None}}}}
+    assert total.tally(records) == {"budget": {"rows": 1, "ahead": 1, "three_times": 1},
+                                    "total": {"rows": 1, "ahead": 1, "three_times": 0}}
+
+
+def test_the_loop_at_the_whole_time_names_a_bad_record_and_runs_nothing(tmp_path, capsys):
+    import json
+
+    from benchmarks import tutorial_total_time as total
+
+    (tmp_path / "broken.json").write_text("{not json")
+    (tmp_path / "reanalysis.json").write_text(json.dumps({"cases": {"dark": {"analysis_seconds": 12.0}}}))
+    (tmp_path / "corpus.json").write_text(json.dumps({"cases": {"dark": {"params": {}}}}))
+    assert total.main(["--corpus", str(tmp_path / "broken.json"), "--analysis", str(tmp_path / "reanalysis.json"),
+                       "--results", str(tmp_path / "out")]) == 2
+    assert "broken.json: not JSON" in capsys.readouterr().err
+    assert total.main(["--corpus", str(tmp_path / "corpus.json"), "--analysis", str(tmp_path / "reanalysis.json"),
+                       "--cases", "dark,atlas", "--results", str(tmp_path / "out")]) == 2
+    assert "--cases: atlas: not in both" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists(), "nothing written for a refused command"
