@@ -98,12 +98,13 @@ def coarser_map(answer, sigma, shape, lo: float, hi: float, atlas=None, whole_va
     return reconstruction.reshape(answer.shape), fine_sigma.reshape(answer.shape), terms
 
 
-def plain_coarser(answer, shape, lo: float, hi: float, atlas=None, seen=None) -> np.ndarray:
-    """``answer`` (h, w, C) brought down to ``shape`` and back up as ``coarser_map`` does, each coarse texel the plain
-    mean of its fine texels (within islands) instead of their information-weighted one: the next coarser level that
-    ``resolution_variance``'s derivation takes. ``seen`` (h, w) bool or None: the texels some view sees, taken as
-    islands of their own (a texel no view sees shows its start, no border of the truth's: neither a coarse texel's
-    mean nor the bilinear reconstruction of a seen texel reads it).
+def plain_coarser(answer, shape, atlas=None, seen=None) -> np.ndarray:
+    """``answer`` (h, w, C) brought down to ``shape`` and back up within islands (``IslandAtlas.resize``: the plain
+    mean of each coarse texel's fine texels of its own island, drawn back by island-restricted bilinear weights), as
+    ``coarser_map`` does but unweighted: the next coarser level that ``resolution_variance``'s derivation takes.
+    ``atlas``: the map's ``IslandAtlas`` or None (one island). ``seen`` (h, w) bool or None: the texels some view
+    sees, taken as islands of their own (a texel no view sees shows its start, no border of the truth's: neither a
+    coarse texel's mean nor the bilinear reconstruction of a seen texel reads it).
 
     Weighted by the views' information, a coarse texel follows its one confident fine texel, whose detail then
     vanishes however far its neighbours lie: the metalness sphere's two confident misses were each such a texel, at
@@ -111,14 +112,14 @@ def plain_coarser(answer, shape, lo: float, hi: float, atlas=None, seen=None) ->
     against the plain mean")."""
     answer = np.asarray(answer, np.float64)
     fine_shape = answer.shape[:2]
-    if seen is not None and np.shape(seen) == fine_shape and not np.all(seen):
-        labels = 0 if atlas is None else np.asarray(atlas.labels(fine_shape))
-        atlas = IslandAtlas(np.where(np.asarray(seen, bool), labels, -1))
-    # A sigma of nought (floored to 1e-6 by ``texel_evidence``): equal weights, and the prior's none.
-    return coarser_map(answer, np.zeros_like(answer), shape, lo, hi, atlas)[0]
+    labels = np.zeros(fine_shape, np.int64) if atlas is None else np.asarray(atlas.labels(fine_shape))
+    if seen is not None and np.shape(seen) == fine_shape:
+        labels = np.where(np.asarray(seen, bool), labels, -1)
+    islands = IslandAtlas(labels)
+    return islands.resize(islands.resize(answer, shape), fine_shape)
 
 
-def resolution_variance(answer, shape, lo: float, hi: float, atlas=None, seen=None) -> np.ndarray:
+def resolution_variance(answer, shape, atlas=None, seen=None) -> np.ndarray:
     """Per texel, the variance of the finest map's answer that its grid leaves: ``RESOLUTION_SHARE`` of the squared
     detail ``d`` beyond the next coarser level (``shape``), the plain mean of its texels within islands
     (``plain_coarser``; ``atlas``, ``seen`` as there; nought where no view sees the texel, which draws no
@@ -139,7 +140,7 @@ def resolution_variance(answer, shape, lo: float, hi: float, atlas=None, seen=No
     answer = np.asarray(answer, np.float64)
     if seen is not None and np.shape(seen) == answer.shape[:2] and not np.any(seen):
         return np.zeros_like(answer)
-    variance = RESOLUTION_SHARE * (answer - plain_coarser(answer, shape, lo, hi, atlas, seen)) ** 2
+    variance = RESOLUTION_SHARE * (answer - plain_coarser(answer, shape, atlas, seen)) ** 2
     if seen is not None and np.shape(seen) == answer.shape[:2]:
         variance[~np.asarray(seen, bool)] = 0.0
     return variance

@@ -274,7 +274,7 @@ def candidates_for(problem, fp, answer, sigma, answers: dict, constant_sigma, wh
     fine_sigma, fine_terms = sigma, terms
     if coarser and coarse_levels.RESOLUTION_SHARE > 0:  # read here, so that a reanalysis can turn it off
         seen = None if fp.coverage is None else np.asarray(fp.coverage) > 0
-        grid = resolution_variance(answer, coarser[0].resolution, lo, hi, fp.islands, seen)
+        grid = resolution_variance(answer, coarser[0].resolution, fp.islands, seen)
         fine_sigma = widened_sigma(sigma ** 2 + grid, sigma ** 2, (hi - lo) ** 2 / 12.0)
         fine_terms = None if terms is None else dict(terms, resolution=grid)
     fine = Candidate("map", answer, fine_sigma, int(answer.size), resolution=tuple(answer.shape[:2]),

@@ -97,7 +97,7 @@ def test_a_step_leaves_a_quarter_to_three_eighths_of_its_height_as_detail_beyond
     reconstruction, _, _ = coarser_map(answer, np.full(answer.shape, 0.01), (8, 8), 0.0, 1.0)
     detail = np.abs(answer - reconstruction)[4, :, 0]  # a row away from the top and bottom edges
     assert detail.max() == pytest.approx(share * h, abs=2e-3), detail
-    variance = resolution_variance(answer, (8, 8), 0.0, 1.0)
+    variance = resolution_variance(answer, (8, 8))
     assert np.sqrt(variance.max()) <= h / np.sqrt(12.0) + 1e-3
     if column == 9:
         assert np.sqrt(variance.max()) == pytest.approx(h / np.sqrt(12.0), abs=2e-3)
@@ -117,7 +117,7 @@ def test_a_confident_texel_between_two_sides_keeps_its_border_s_term_beside_unco
     sigma[8, 8] = 0.039
     weighted, _, _ = coarser_map(answer, sigma, (8, 8), 0.0, 1.0)
     from_weighted = np.sqrt(coarse.RESOLUTION_SHARE) * abs(answer[8, 8, 0] - weighted[8, 8, 0])
-    from_plain = np.sqrt(resolution_variance(answer, (8, 8), 0.0, 1.0))
+    from_plain = np.sqrt(resolution_variance(answer, (8, 8)))
     assert from_plain[8, 8, 0] > 2.0 * from_weighted and from_plain[8, 8, 0] > 0.12, (from_plain[8, 8], from_weighted)
     assert np.all(from_plain[:, :6] < 1e-6) and np.all(from_plain[:6] < 1e-6), "the flat metal away from it"
 
@@ -129,10 +129,10 @@ def test_texels_no_view_sees_give_no_border_to_their_seen_neighbours():
     answer[:, 7:] = 0.5
     seen = np.zeros((16, 16), bool)
     seen[:, :7] = True
-    with_seen = resolution_variance(answer, (8, 8), 0.0, 1.0, seen=seen)
+    with_seen = resolution_variance(answer, (8, 8), seen=seen)
     assert np.max(with_seen) < 1e-12, "and the unseen texels, which draw no compromise, none either"
-    assert np.max(resolution_variance(answer, (8, 8), 0.0, 1.0, seen=np.zeros_like(seen))) == 0.0, "a map unseen"
-    assert np.max(resolution_variance(answer, (8, 8), 0.0, 1.0)[seen]) > 0.005
+    assert np.max(resolution_variance(answer, (8, 8), seen=np.zeros_like(seen))) == 0.0, "a map unseen"
+    assert np.max(resolution_variance(answer, (8, 8))[seen]) > 0.005
 
 
 def test_the_grid_s_term_sees_no_border_between_two_islands():
@@ -143,9 +143,9 @@ def test_the_grid_s_term_sees_no_border_between_two_islands():
     labels[:, 20:22] = -1
     answer = np.where(labels[..., None] == 1, 0.8, 0.2)
     atlas = IslandAtlas(labels)
-    on_islands = resolution_variance(answer, (16, 16), 0.0, 1.0, atlas=atlas)
+    on_islands = resolution_variance(answer, (16, 16), atlas=atlas)
     assert np.max(on_islands[labels >= 0]) < 1e-12, np.max(on_islands[labels >= 0])
-    assert np.max(resolution_variance(answer, (16, 16), 0.0, 1.0)[labels >= 0]) > 0.01
+    assert np.max(resolution_variance(answer, (16, 16))[labels >= 0]) > 0.01
 
 
 def test_the_finest_map_candidate_carries_its_grid_in_its_sigma_and_the_simpler_ones_do_not(monkeypatch):
@@ -163,7 +163,7 @@ def test_the_finest_map_candidate_carries_its_grid_in_its_sigma_and_the_simpler_
     terms = {"information": sigma ** 2}
     options = select.candidates_for(problem, fp, answer, sigma, {fp.key: answer}, None, terms=terms)
     fine, nearest = options[0], next(c for c in options if c.detail.endswith("coarser"))
-    expected = resolution_variance(answer, nearest.resolution, 0.0, 1.0, fp.islands, np.asarray(fp.coverage) > 0)
+    expected = resolution_variance(answer, nearest.resolution, fp.islands, np.asarray(fp.coverage) > 0)
     # The seen band's interior, beside the step on a coarser texel's edge: h/4 of detail; nothing away from it.
     assert np.allclose(expected[5:15, 7:9], 16 / 27 * (0.35 / 4) ** 2, rtol=0.02), "the stripes' edge: a border"
     assert expected[:, :6].max() < 1e-9 and expected[:, 10:].max() < 1e-9
