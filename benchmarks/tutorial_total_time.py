@@ -33,10 +33,7 @@ import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 import corpus  # noqa: E402
 import corpus_cases  # noqa: E402
-
-
-class UsageError(Exception):
-    """A bad argument or record: one line for the user."""
+from corpus import UsageError  # noqa: E402  (the corpus's own: a bad argument or record, one line for the user)
 
 
 def load_record(path: Path, what: str) -> dict:
