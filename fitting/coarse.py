@@ -138,11 +138,12 @@ def resolution_variance(answer, shape, atlas=None, seen=None) -> np.ndarray:
     by half a coarse texel would put every step through a middle, and give the flat texels beside it a term of ``h /
     8``'s: not taken)."""
     answer = np.asarray(answer, np.float64)
-    if seen is not None and np.shape(seen) == answer.shape[:2] and not np.any(seen):
+    seen = np.asarray(seen, bool) if seen is not None and np.shape(seen) == answer.shape[:2] else None
+    if seen is not None and not seen.any():
         return np.zeros_like(answer)
     variance = RESOLUTION_SHARE * (answer - plain_coarser(answer, shape, atlas, seen)) ** 2
-    if seen is not None and np.shape(seen) == answer.shape[:2]:
-        variance[~np.asarray(seen, bool)] = 0.0
+    if seen is not None:
+        variance[~seen] = 0.0
     return variance
 
 
