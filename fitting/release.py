@@ -23,8 +23,10 @@ analysis on chooses.
 Where the version kept does not render better than the other by ``select.TOLD_APART`` standard errors (the decayed
 map kept on a tie, or beaten by less than the margin), the views have not told the two apart, and the other is
 as good an answer: ``other_versions`` hands it to the model selection, which widens the map's sigma by their
-difference as it does for any candidate it could not tell apart (``select.widen_for_ambiguity``). Measured on
-the WaterBottle fits (docs/fitting.md, "The release's other version, not told apart").
+difference as it does for any candidate it could not tell apart (``select.widen_for_ambiguity``), or, where a model
+built from the map is chosen, its sigma by that model's difference from the same model built from the other version
+(``select.same_model_of``). Measured on the WaterBottle fits (docs/fitting.md, "The release's other version, not
+told apart", "A model built from the map carries the release's other version too").
 
 Measured (docs/fitting.md, "The decay released for the end"). A first version kept only the decayed maps of the
 release's moment, not a branch carried to the end: the metalness sphere went 0.202 -> 0.115 at 120 s, but in a

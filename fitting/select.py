@@ -336,7 +336,8 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
     [Partition]}: the partitions of each map's regions (None: ``fitting.regions.partitions``). ``other_versions``
     {key: ``fitting.release.OtherVersion``}: a map's version the release did not keep, which the views did not tell
     apart from the kept one: where the map itself is chosen, it widens its sigma as a candidate not told apart
-    does (its loss and standard error are the release's). ``begin(name)``: called
+    does (its loss and standard error are the release's); where a model built from the map is chosen, the same
+    model built from the other version does (``same_model_of``). ``begin(name)``: called
     as each part begins ("candidates", "refit", "start check", "detail check", "flips";
     ``fitting.progress.AnalysisStages.begin``)."""
     begin("candidates")
@@ -466,9 +467,21 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         chosen, detail_checks = detail_support.check_spreads(problem, judge, chosen, best, answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
+    by_key = {fp.key: fp for fp in problem.fitted}
     for key, other in (other_versions or {}).items():
-        if key in judged and judged[key] is options[key][0]:  # the map itself chosen: its other version is one too
+        if key not in judged:
+            continue
+        if judged[key] is options[key][0]:  # the map itself chosen: its other version is one too
             comparisons.append(release_comparison(key, chosen[key], judged[key], other))
+            continue
+        # A model built from the map (a coarser level, regions, a constant): the same model built from the other
+        # version is as good an answer as it, since the views did not tell the two maps apart.
+        counterpart = same_model_of(judged[key], candidates_for(
+            problem, by_key[key], other.answer.reshape(np.shape(answers[key])), sigma[key], answers, value_sigma,
+            whole_variance, None, None, (offered or {}).get(key)))
+        if counterpart is not None:
+            comparisons.append(release_comparison(key, chosen[key], judged[key], other, counterpart.answer,
+                                                  f"{judged[key].label} of the {other.version} map"))
     ambiguous = {}
     for fp in problem.fitted:
         widened = widen_for_ambiguity(chosen[fp.key], [c for c in comparisons if c.key == fp.key],
@@ -570,15 +583,29 @@ class Comparison:
     label: str
 
 
-def release_comparison(key: str, pick: Candidate, judged: Candidate, other) -> Comparison:
+def release_comparison(key: str, pick: Candidate, judged: Candidate, other, counterpart=None,
+                       label: str | None = None) -> Comparison:
     """The release's comparison of a map's two versions (``other``: ``fitting.release.OtherVersion``) as one of the
-    selection's, the map as ``judged`` its incumbent: the other version's answer moved by what the map's answer
-    moved since it was judged (a region the flips relabelled), so that its difference to ``pick`` is the two
-    versions' own."""
-    answer = np.asarray(pick.answer, np.float64) + (np.asarray(other.answer, np.float64).reshape(judged.answer.shape)
+    selection's, the pick as ``judged`` its incumbent. ``counterpart``: the judged model built from the other
+    version (``same_model_of``; None: the other version itself, where the map is the pick), under ``label`` (None:
+    the version's). Its answer is moved by what the pick's answer moved since it was judged (a region the flips
+    relabelled), so that its difference to ``pick`` is the two versions' own. The loss and standard error are the
+    release's, the two maps': a model built from each of two maps the views do not tell apart is not told apart
+    either (a mean of texels differs by less than they do)."""
+    theirs = other.answer if counterpart is None else counterpart
+    answer = np.asarray(pick.answer, np.float64) + (np.asarray(theirs, np.float64).reshape(judged.answer.shape)
                                                     - np.asarray(judged.answer, np.float64))
     candidate = replace(judged, answer=answer, sigma=None, terms=None, detail=other.version)
-    return Comparison(key, candidate, other.loss, judged, other.kept_loss, other.error, other.label)
+    return Comparison(key, candidate, other.loss, judged, other.kept_loss, other.error, label or other.label)
+
+
+def same_model_of(pick: Candidate, others: list) -> Candidate | None:
+    """The candidate among ``others`` (``candidates_for`` of another answer of the same map) that is ``pick``'s
+    model: the same label and grid. None for a model no map answer shapes: the start (``held``), a refitted model
+    (its values are the views', the map only its starting point), one on its range's end."""
+    if pick.model == "held" or pick.detail == AT_END or pick.detail.endswith("refitted"):
+        return None
+    return next((c for c in others if c.label == pick.label and np.shape(c.answer) == np.shape(pick.answer)), None)
 
 
 def widen_for_ambiguity(pick: Candidate, comparisons: list, prior_variance: float = np.inf,
@@ -649,4 +676,4 @@ def fill_unseen(fp, pick: Candidate, options: list):
 __all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
            "AT_END", "with_ambiguity", "Comparison", "release_comparison", "TOLD_APART",
            "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners", "Candidate",
-           "candidates_for", "ORDER", "StartCheck", "START_SIGMAS", "START_CHECK"]
+           "candidates_for", "ORDER", "StartCheck", "START_SIGMAS", "START_CHECK", "same_model_of"]

@@ -174,3 +174,50 @@ def test_through_the_selection_a_chosen_map_carries_its_other_version_in_its_sig
     _, plain, plain_sigmas, _ = select.select_models(problem, answers, sigma, 16)
     assert "map: released" not in plain["roughness"].get("not_told_apart", [])
     assert np.all(plain_sigmas[fp.key] < sigmas[fp.key] - 0.03)
+
+
+def test_the_model_built_from_a_map_is_matched_in_the_other_versions_candidates():
+    """``select.same_model_of``: a coarser level, a region model or a constant picked from the map has its twin
+    among the candidates built from the other version (same label and grid); the start, a refitted model and a
+    value on its range's end are no map's, and have none."""
+    from fitting.select import AT_END, Candidate, same_model_of
+
+    def candidate(model, detail="", shape=(4, 4, 1), value=0.3):
+        return Candidate(model, np.full(shape, value), np.full(shape, 0.01), 1, detail)
+
+    others = [candidate("map"), candidate("map", "2x2, coarser", value=0.4), candidate("regions", "UV islands (2)",
+              (8, 8, 1), 0.5), candidate("constant", value=0.6), candidate("held", value=0.5)]
+    assert same_model_of(candidate("map", "2x2, coarser"), others) is others[1]
+    assert same_model_of(candidate("regions", "UV islands (2)", (8, 8, 1)), others) is others[2]
+    assert same_model_of(candidate("regions", "UV islands (2)", (4, 4, 1)), others) is None, "another grid"
+    assert same_model_of(candidate("constant"), others) is others[3]
+    assert same_model_of(candidate("held"), others) is None
+    assert same_model_of(candidate("regions", "UV islands (2), refitted", (8, 8, 1)), others) is None
+    assert same_model_of(candidate("constant", AT_END), others) is None
+
+
+def test_through_the_selection_a_constant_built_from_the_map_carries_the_other_versions_constant():
+    """``select_models(other_versions=...)`` where a simpler model than the map wins (a uniform roughness answered
+    by one constant): the same constant built from the released version, which the views did not tell apart,
+    widens its sigma by the two constants' difference, and the report names it; without it, the constant's own."""
+    from fitting import select
+    from fitting.problem import Problem
+    from fitting.release import OtherVersion
+
+    config = make_config(sphere_scene(np.full((16, 16), 0.4, np.float32)), ["roughness"], res=24, views=3,
+                         start_resolution=8, max_resolution=8)
+    problem = Problem.build(config)
+    fp = problem.fitted[0]
+    answer = np.full((8, 8, 1), 0.4)
+    answers, sigma = {fp.key: answer}, {fp.key: np.full(answer.shape, 0.01)}
+    constant_sigma = {fp.key: np.array([0.002])}
+    version = answer + 0.03
+    other = {fp.key: OtherVersion(version, 1.0, 1.0, 1e-3, "released")}
+    _, report, sigmas, _ = select.select_models(problem, answers, sigma, 16, constant_sigma, other_versions=other)
+    assert report["roughness"]["model"] == "constant", report["roughness"]
+    assert "constant of the released map" in report["roughness"]["not_told_apart"]
+    assert np.all(sigmas[fp.key] >= 0.03 - 1e-9)
+    _, plain, plain_sigmas, _ = select.select_models(problem, answers, sigma, 16, constant_sigma)
+    assert plain["roughness"]["model"] == "constant"
+    assert "constant of the released map" not in plain["roughness"].get("not_told_apart", [])
+    assert np.all(plain_sigmas[fp.key] < 0.02)
