@@ -53,6 +53,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
 
 import corpus_cases  # noqa: E402
+from records import override  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results"
 OUT = ROOT / "benchmarks" / "out" / "corpus"
@@ -407,12 +408,14 @@ def fit_defaults() -> dict:
             for f in dataclasses.fields(FitSettings)}
 
 
-def method_settings(options: dict | None) -> dict:
+def method_settings(options: dict | None, changed: dict | None = None) -> dict:
     """Every method field of the fit table as this run fits with it: this code's defaults with ``options`` over
-    them. Recorded with a run (``method``) so that a merge compares what the runs fitted with, not only the options
+    them, and each module constant ``changed`` by ``--set`` ({name: {"was", "now"}}, ``records.override``) at its
+    value. Recorded with a run (``method``) so that a merge compares what the runs fitted with, not only the options
     they named: a default that changes between two runs changes the method though neither named it."""
     settings = {name: value for name, value in fit_defaults().items() if name not in NOT_METHOD}
     settings.update(options or {})
+    settings.update({name: change["now"] for name, change in (changed or {}).items()})
     return settings
 
 
@@ -665,6 +668,10 @@ def parse(argv):
                         "e.g. detail_release=0.25; repeatable); the headline runs without it")
     parser.add_argument("--no-tutorial", action="store_true", help="skip the tutorial loop (a variant of the "
                         "method set against the default's run, which has the loop's figures)")
+    parser.add_argument("--set", action="append", default=[], metavar="MODULE.NAME=VALUE",
+                        help="a module constant of the method changed for every case alike (an experiment that is no "
+                        "[fit] option, e.g. fitting.problem.LEVELS_BEYOND_VIEWS=1; repeatable): recorded with the "
+                        "run's settings, so that a merge never mixes it with runs without it")
     args = parser.parse_args(argv)
     args.method = method_options(args.fit)
     if args.tutorial_from and not args.merge:
@@ -707,11 +714,16 @@ def main(argv=None) -> int:
     command = "python benchmarks/corpus.py" + "".join(
         f" {flag} {value}" for flag, value in (("--cases", args.cases), ("--seconds", args.seconds),
                                                  ("--steps", args.steps)) if value) + "".join(
-        f" --fit {item}" for item in args.fit) + (" --no-tutorial" if args.no_tutorial else "")
+        f" --fit {item}" for item in args.fit) + "".join(f" --set {item}" for item in args.set) + (
+        " --no-tutorial" if args.no_tutorial else "")
+    changed = dict(override(item) for item in args.set)  # applied here, before any case is built
     records, skipped = {}, []
     data = {"benchmark": "corpus", "command": command, "machine": machine, "mitsuba": mi.__version__,
             "seconds_per_case": seconds, "full_budget": corpus_cases.SECONDS, "targets": TARGETS,
-            "skipped": skipped, "cases": records, "method": method_settings(args.method), "commit": code_version()}
+            "skipped": skipped, "cases": records, "method": method_settings(args.method, changed),
+            "commit": code_version()}
+    if changed:
+        data["changed"] = changed
     if args.method:
         data["method_options"] = args.method
     for name in names:

@@ -28,27 +28,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import materials  # noqa: E402,F401  (first: libLLVM and the variant)
+from records import override  # noqa: E402
 
 FIGURES = ("model", "regions", "map_level", "rmse_seen", "rmse_identifiable", "identifiable_fraction",
            "calibration", "unidentifiable_by")
-
-
-def override(assignment: str):
-    """``--set fitting.coarse.COARSER_LEVELS=0``: a module constant of the analysis, changed for this run (an
-    ablation on the very same estimates); returns (name, {"was": ..., "now": ...}) for the record."""
-    import ast
-    import importlib
-
-    name, _, text = assignment.partition("=")
-    module_name, _, attribute = name.strip().rpartition(".")
-    try:
-        module = importlib.import_module(module_name)
-        old = getattr(module, attribute)
-        value = ast.literal_eval(text.strip())
-    except (ImportError, AttributeError, ValueError, SyntaxError) as error:
-        raise SystemExit(f"pbrfit: error: --set {assignment}: {type(error).__name__}: {error}") from error
-    setattr(module, attribute, value)
-    return name.strip(), {"was": repr(old), "now": repr(value)}
 
 
 def shown(value) -> str:

@@ -34,6 +34,14 @@ from .views import (load_scene, load_targets, place_cameras, render_targets, sha
                     uv_observations)
 
 
+#: Ladder levels the fit goes beyond the finest level the views resolve (``max_resolution = "auto"``: the
+#: ``pixels_per_texel`` rule's), which stays the metric grid; the model selection offers the coarser levels, so the
+#: views judge whether they support the finer one. 0: the ladder stops where the views' resolution does. Read at each
+#: build, so that an experiment can change it (``benchmarks/corpus.py --set``; measured at 1 on eight fits:
+#: docs/fitting.md, "One ladder level more than the views' resolution").
+LEVELS_BEYOND_VIEWS = 0
+
+
 def _tensor(image) -> "mi.TensorXf":
     return mi.TensorXf(np.ascontiguousarray(np.asarray(image)[..., :3], np.float32))
 
@@ -120,14 +128,15 @@ class Problem:
             # A texture fitted as a constant still gets a metric grid: it is scored against every texel.
             if settings.max_resolution == "auto":
                 need = settings.pixels_per_texel / fp.declaration.signal_weight
-                finest = choose_finest(lambda shape: splat_counts(uv, shape), fp.full_shape,
-                                       settings.start_resolution, need)
+                resolved = choose_finest(lambda shape: splat_counts(uv, shape), fp.full_shape,
+                                         settings.start_resolution, need)
+                finest = min(resolved * 2 ** LEVELS_BEYOND_VIEWS, max(fp.full_shape[:2]))
             else:
-                finest = min(int(settings.max_resolution), max(fp.full_shape[:2]))
+                finest = resolved = min(int(settings.max_resolution), max(fp.full_shape[:2]))
             fp.levels = ladder(settings.start_resolution, finest)
             if fp.kind == "map" and settings.islands:
                 fp.islands = atlas_for(shapes, level_shape(fp.levels[-1], fp.full_shape))
-            fp.metric_shape = level_shape(settings.metric_resolution or fp.levels[-1], fp.full_shape)
+            fp.metric_shape = level_shape(settings.metric_resolution or resolved, fp.full_shape)
             fp.coverage = splat_counts(uv, level_shape(fp.levels[-1], fp.full_shape))
             fp.metric_coverage = splat_counts(uv, fp.metric_shape)
             texture = (ids, tuple(fp.full_shape[:2]))

@@ -371,3 +371,33 @@ def test_the_loop_at_the_whole_time_names_a_bad_record_and_runs_nothing(tmp_path
                        "--cases", "dark,atlas", "--results", str(tmp_path / "out")]) == 2
     assert "--cases: atlas: not in both" in capsys.readouterr().err
     assert not (tmp_path / "out").exists(), "nothing written for a refused command"
+
+
+def test_a_constant_set_for_a_run_is_in_its_settings_and_a_merge_never_mixes_it(tmp_path, monkeypatch):
+    """``--set MODULE.NAME=VALUE`` (``records.override``): the constant changed for the run, its old and new values
+    recorded, and the new one among the run's settings, so that a merge refuses a run without it; a name that is no
+    constant of the method is named in one line."""
+    import json
+
+    from benchmarks import corpus as runner
+    from benchmarks.records import override
+    from fitting import problem
+
+    monkeypatch.setattr(problem, "LEVELS_BEYOND_VIEWS", problem.LEVELS_BEYOND_VIEWS)  # restored after the test
+    assert runner.parse(["--set", "fitting.problem.LEVELS_BEYOND_VIEWS=1"]).set == [
+        "fitting.problem.LEVELS_BEYOND_VIEWS=1"]
+    changed = dict([override("fitting.problem.LEVELS_BEYOND_VIEWS=1")])
+    assert problem.LEVELS_BEYOND_VIEWS == 1
+    assert changed == {"fitting.problem.LEVELS_BEYOND_VIEWS": {"was": "0", "now": "1"}}
+    settings = runner.method_settings(None, changed)
+    assert settings["fitting.problem.LEVELS_BEYOND_VIEWS"] == "1"
+
+    def run(name, method):
+        path = _run_record(tmp_path / name, 120.0, {"dark": 1})
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), method=method, commit="abc")))
+        return path
+
+    with pytest.raises(runner.UsageError, match="different settings .*LEVELS_BEYOND_VIEWS = '1' / the default"):
+        runner.merge([run("set.json", settings), run("plain.json", runner.method_settings(None))])
+    with pytest.raises(SystemExit, match="--set fitting.problem.LEVELS_BEYOND=1: AttributeError"):
+        override("fitting.problem.LEVELS_BEYOND=1")

@@ -149,3 +149,26 @@ def test_a_checkpoint_round_trip_restores_latents_and_adam_state():
         latents.fold_average(0.9)
     np.testing.assert_allclose(b.latent(fp.key).numpy(), a.latent(fp.key).numpy(), rtol=1e-6)
     np.testing.assert_allclose(b.estimate(fp.key), a.estimate(fp.key), rtol=1e-6)
+
+
+def test_levels_beyond_the_views_go_past_their_resolution_and_leave_the_metric_grid_there(monkeypatch):
+    """``problem.LEVELS_BEYOND_VIEWS``: the ladder goes that many levels past the finest one the views resolve (the
+    ``pixels_per_texel`` rule), the metric grid and its truth stay at the views' level; 0 stops where they do."""
+    from fit_fixtures import make_config, sphere_scene, stripes
+    from fitting import problem as problem_module
+    from fitting.problem import Problem
+
+    def built(beyond):
+        monkeypatch.setattr(problem_module, "LEVELS_BEYOND_VIEWS", beyond)
+        config = make_config(sphere_scene(stripes(64)), ["roughness"], res=24, views=3, start_resolution=4,
+                             pixels_per_texel=1.0)
+        return Problem.build(config).fitted[0]
+
+    views = built(0)
+    finer = built(1)
+    assert views.levels[-1] < 64, "the views' own level must leave room for one more"
+    assert finer.levels == views.levels + [2 * views.levels[-1]]
+    assert finer.metric_shape == views.metric_shape == (views.levels[-1], views.levels[-1])
+    np.testing.assert_array_equal(finer.truth_metric, views.truth_metric)
+    np.testing.assert_array_equal(finer.metric_coverage, views.metric_coverage)
+    assert finer.coverage.shape == (2 * views.levels[-1],) * 2
