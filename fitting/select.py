@@ -467,21 +467,21 @@ def select_models(problem, answers: dict, sigma: dict, spp: int, constant_sigma:
         chosen, detail_checks = detail_support.check_spreads(problem, judge, chosen, best, answers, sigma)
     begin("flips")
     chosen, _, _, flipped = try_flips(problem, judge, chosen, best, best_loss, dof(chosen))
-    by_key = {fp.key: fp for fp in problem.fitted}
-    for key, other in (other_versions or {}).items():
-        if key not in judged:
+    for fp in problem.fitted:
+        other, pick = (other_versions or {}).get(fp.key), judged.get(fp.key)
+        if other is None or pick is None:
             continue
-        if judged[key] is options[key][0]:  # the map itself chosen: its other version is one too
-            comparisons.append(release_comparison(key, chosen[key], judged[key], other))
-            continue
-        # A model built from the map (a coarser level, regions, a constant): the same model built from the other
-        # version is as good an answer as it, since the views did not tell the two maps apart.
-        counterpart = same_model_of(judged[key], candidates_for(
-            problem, by_key[key], other.answer.reshape(np.shape(answers[key])), sigma[key], answers, value_sigma,
-            whole_variance, None, None, (offered or {}).get(key)))
-        if counterpart is not None:
-            comparisons.append(release_comparison(key, chosen[key], judged[key], other, counterpart.answer,
-                                                  f"{judged[key].label} of the {other.version} map"))
+        if pick is options[fp.key][0]:  # the map itself chosen: its other version is one too
+            comparisons.append(release_comparison(fp.key, chosen[fp.key], pick, other))
+        elif built_from_map(pick):
+            # A model built from the map (a coarser level, regions, a constant): the same model built from the other
+            # version is as good an answer as it, since the views did not tell the two maps apart.
+            counterpart = same_model_of(pick, candidates_for(
+                problem, fp, other.answer.reshape(np.shape(answers[fp.key])), sigma[fp.key], answers, value_sigma,
+                whole_variance, None, None, (offered or {}).get(fp.key)))
+            if counterpart is not None:
+                comparisons.append(release_comparison(fp.key, chosen[fp.key], pick, other, counterpart.answer,
+                                                      f"{pick.label} of the {other.version} map"))
     ambiguous = {}
     for fp in problem.fitted:
         widened = widen_for_ambiguity(chosen[fp.key], [c for c in comparisons if c.key == fp.key],
@@ -599,12 +599,16 @@ def release_comparison(key: str, pick: Candidate, judged: Candidate, other, coun
     return Comparison(key, candidate, other.loss, judged, other.kept_loss, other.error, label or other.label)
 
 
+def built_from_map(pick: Candidate) -> bool:
+    """Whether ``pick``'s answer is shaped by the map's texels, so that another answer of the map gives it a twin
+    (``same_model_of``): not the start (``held``), a refitted model (its values are the views', the map only its
+    starting point) or a value on its range's end."""
+    return not (pick.model == "held" or pick.detail == AT_END or pick.detail.endswith("refitted"))
+
+
 def same_model_of(pick: Candidate, others: list) -> Candidate | None:
     """The candidate among ``others`` (``candidates_for`` of another answer of the same map) that is ``pick``'s
-    model: the same label and grid. None for a model no map answer shapes: the start (``held``), a refitted model
-    (its values are the views', the map only its starting point), one on its range's end."""
-    if pick.model == "held" or pick.detail == AT_END or pick.detail.endswith("refitted"):
-        return None
+    model, a model ``built_from_map``: the same label and grid; None where there is none."""
     return next((c for c in others if c.label == pick.label and np.shape(c.answer) == np.shape(pick.answer)), None)
 
 
@@ -676,4 +680,4 @@ def fill_unseen(fp, pick: Candidate, options: list):
 __all__ = ["select_models", "fitted_degrees_of_freedom", "widen_for_ambiguity", "at_range_end", "END_SIGMAS",
            "AT_END", "with_ambiguity", "Comparison", "release_comparison", "TOLD_APART",
            "information_weighted_constant", "HeldOutJudge", "NO_EVIDENCE", "relief_partners", "Candidate",
-           "candidates_for", "ORDER", "StartCheck", "START_SIGMAS", "START_CHECK", "same_model_of"]
+           "candidates_for", "ORDER", "StartCheck", "START_SIGMAS", "START_CHECK", "same_model_of", "built_from_map"]

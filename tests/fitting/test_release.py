@@ -179,8 +179,8 @@ def test_through_the_selection_a_chosen_map_carries_its_other_version_in_its_sig
 def test_the_model_built_from_a_map_is_matched_in_the_other_versions_candidates():
     """``select.same_model_of``: a coarser level, a region model or a constant picked from the map has its twin
     among the candidates built from the other version (same label and grid); the start, a refitted model and a
-    value on its range's end are no map's, and have none."""
-    from fitting.select import AT_END, Candidate, same_model_of
+    value on its range's end are no map's (``built_from_map``), and have none."""
+    from fitting.select import AT_END, Candidate, built_from_map, same_model_of
 
     def candidate(model, detail="", shape=(4, 4, 1), value=0.3):
         return Candidate(model, np.full(shape, value), np.full(shape, 0.01), 1, detail)
@@ -191,9 +191,11 @@ def test_the_model_built_from_a_map_is_matched_in_the_other_versions_candidates(
     assert same_model_of(candidate("regions", "UV islands (2)", (8, 8, 1)), others) is others[2]
     assert same_model_of(candidate("regions", "UV islands (2)", (4, 4, 1)), others) is None, "another grid"
     assert same_model_of(candidate("constant"), others) is others[3]
-    assert same_model_of(candidate("held"), others) is None
-    assert same_model_of(candidate("regions", "UV islands (2), refitted", (8, 8, 1)), others) is None
-    assert same_model_of(candidate("constant", AT_END), others) is None
+    assert same_model_of(candidate("regions", "base colour (4)", (8, 8, 1)), others) is None, "no such partition"
+    for model in (candidate("map", "2x2, coarser"), candidate("regions", "UV islands (2)"), candidate("constant")):
+        assert built_from_map(model)
+    for model in (candidate("held"), candidate("regions", "UV islands (2), refitted"), candidate("constant", AT_END)):
+        assert not built_from_map(model)
 
 
 def test_through_the_selection_a_constant_built_from_the_map_carries_the_other_versions_constant():
