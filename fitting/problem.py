@@ -37,8 +37,9 @@ from .views import (load_scene, load_targets, place_cameras, render_targets, sha
 #: Ladder levels the fit goes beyond the finest level the views resolve (``max_resolution = "auto"``: the
 #: ``pixels_per_texel`` rule's), which stays the metric grid; the model selection offers the coarser levels, so the
 #: views judge whether they support the finer one. 0: the ladder stops where the views' resolution does. Read at each
-#: build, so that an experiment can change it (``benchmarks/corpus.py --set``; measured at 1 on eight fits:
-#: docs/fitting.md, "One ladder level more than the views' resolution").
+#: build, so that an experiment can change it (``benchmarks/corpus.py --set``). Measured at 1 on the corpus: better by
+#: more than 0.005 on 9 of 28 map rows (the metalness sphere 0.114 -> 0.094), worse on 8 (the joint fits, the
+#: fragmented atlas, two targets missed there): docs/fitting.md, "One ladder level more than the views' resolution".
 LEVELS_BEYOND_VIEWS = 0
 
 
